@@ -1,0 +1,231 @@
+"""Placement geometry on the heightmap: resting heights, support and the analytic masks.
+
+Every function here works on one heightmap and one oriented box with *traced* dims, so one compiled
+program serves every box in the buffer. Footprint-wide reductions are loops over the static bound
+K = max box dimension, each step a shifted view of the padded heightmap masked by the traced dims:
+static shapes, no gathers, and XLA fuses the chain into a few kernels.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from palletjax.types import EnvConfig, orientation_table
+
+# Edge normals (a, b) of the polygon that stands in for the convex hull of the supported cells: all
+# primitive integer directions with |a|, |b| <= 2. The polygon circumscribes the hull, and equals it
+# whenever every hull edge has one of these slopes (axis-aligned, 45 degrees, 1:2 and 2:1).
+HULL_DIRECTIONS: tuple[tuple[int, int], ...] = (
+    (1, 0), (0, 1), (-1, 0), (0, -1),
+    (1, 1), (1, -1), (-1, 1), (-1, -1),
+    (1, 2), (2, 1), (-1, 2), (2, -1), (1, -2), (-2, 1), (-1, -2), (-2, -1),
+)  # fmt: skip
+
+
+class PlacementFeatures(NamedTuple):
+    """Per-corner-cell facts for one oriented box; every field is (L, W)."""
+
+    resting_height: jax.Array  # int32, inches: max of the heightmap under the footprint
+    support_count: jax.Array  # int32, footprint cells whose height equals the resting height
+    corner_count: jax.Array  # int32, 0..4 bottom corners supported
+    footprint_sum: jax.Array  # int32, sum of heights under the footprint (inch * cells)
+    com_inside: jax.Array  # bool, box centre strictly inside the support hull by the margin
+    geometric: jax.Array  # bool, inside the pallet and under the height limit
+
+
+def oriented_dims(dims: jax.Array, orientation: jax.Array) -> jax.Array:
+    """(..., 3) dims as listed -> (..., 3) dims along (x, y, z) for orientation index 0..5."""
+    permutation = jnp.asarray(orientation_table())[orientation]  # (..., 3)
+    return jnp.take_along_axis(dims, permutation, axis=-1)
+
+
+def all_orientations(dims: jax.Array) -> jax.Array:
+    """(..., 3) dims -> (..., 6, 3): the box in each of the 6 orientations."""
+    return dims[..., orientation_table()]
+
+
+def placement_features(heightmap: jax.Array, dims: jax.Array, config: EnvConfig) -> PlacementFeatures:
+    """Facts about placing a box of oriented `dims` (3,) int32 with its corner on every cell.
+
+    Args:
+      heightmap: (L, W) int32, inches.
+      dims: (3,) int32 oriented (l, w, h), inches; traced.
+      config: static sizes (L, W, H, K, com_margin).
+    Returns:
+      PlacementFeatures of (L, W) arrays; values where the box leaves the pallet are meaningless
+      and masked out by `geometric`.
+    """
+    size_x, size_y = config.pallet_length, config.pallet_width
+    k = config.max_footprint
+    length, width = dims[0], dims[1]
+    padded = _pad(heightmap, config)  # (L+K-1, W+K-1)
+
+    def view(i: int, j: int) -> jax.Array:
+        """(L, W) heights at offset (i, j) from every corner cell."""
+        return padded[i : i + size_x, j : j + size_y]
+
+    resting = resting_height(heightmap, dims, config)
+
+    support_count = jnp.zeros((size_x, size_y), jnp.int32)
+    # Per footprint row i: the first and last supported column (K = none / -1 = none).
+    row_first, row_last = [], []
+    for i in range(k):
+        first = jnp.full((size_x, size_y), k, jnp.int32)
+        last = jnp.full((size_x, size_y), -1, jnp.int32)
+        for j in range(k):
+            inside = (i < length) & (j < width)
+            heights = view(i, j)
+            supported = inside & (heights == resting)
+            support_count += supported.astype(jnp.int32)
+            first = jnp.where(supported, jnp.minimum(first, j), first)
+            last = jnp.where(supported, j, last)
+        row_first.append(first)
+        row_last.append(last)
+
+    corner_count = jnp.zeros((size_x, size_y), jnp.int32)
+    for corner_x in (0, length - 1):
+        for corner_y in (0, width - 1):
+            corner = jax.lax.dynamic_slice(padded, (corner_x, corner_y), (size_x, size_y))
+            corner_count += (corner == resting).astype(jnp.int32)
+
+    # Centre (l/2, w/2) inside the hull of the supported unit cells, tested against each edge normal
+    # u: max over supported cells of u . (cell centre) + (|a| + |b|) / 2 must exceed u . centre
+    # by margin * |u|.
+    centre_x = length.astype(jnp.float32) / 2.0
+    centre_y = width.astype(jnp.float32) / 2.0
+    com_inside = jnp.ones((size_x, size_y), bool)
+    for a, b in HULL_DIRECTIONS:
+        reach = jnp.full((size_x, size_y), -jnp.inf, jnp.float32)
+        for i in range(k):
+            has_support = row_last[i] >= 0
+            best_column = jnp.maximum(b * (row_first[i] + 0.5), b * (row_last[i] + 0.5))
+            value = a * (i + 0.5) + best_column
+            reach = jnp.where(has_support, jnp.maximum(reach, value), reach)
+        slack = reach + 0.5 * (abs(a) + abs(b)) - (a * centre_x + b * centre_y)
+        com_inside &= slack > config.com_margin * float(np.hypot(a, b)) + 1e-6
+
+    geometric = geometric_feasible(resting, dims, config)
+    summed = footprint_sum(heightmap, dims, config)
+    return PlacementFeatures(resting, support_count, corner_count, summed, com_inside, geometric)
+
+
+def _pad(heightmap: jax.Array, config: EnvConfig) -> jax.Array:
+    """(L, W) -> (L+K-1, W+K-1) int32, zero beyond the pallet so every footprint view is in bounds."""
+    k = config.max_footprint
+    return jnp.pad(heightmap.astype(jnp.int32), ((0, k - 1), (0, k - 1)))
+
+
+def resting_height(heightmap: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
+    """(L, W) int32: max height under the footprint of oriented dims (3,), for every corner cell.
+
+    Separable: a max along y over the footprint width, then along x over its length: 2K shifted views.
+    """
+    size_x, size_y = config.pallet_length, config.pallet_width
+    k = config.max_footprint
+    padded = _pad(heightmap, config)
+    row_max = jnp.zeros((size_x + k - 1, size_y), jnp.int32)
+    for j in range(k):
+        row_max = jnp.where(j < dims[1], jnp.maximum(row_max, padded[:, j : j + size_y]), row_max)
+    resting = jnp.zeros((size_x, size_y), jnp.int32)
+    for i in range(k):
+        resting = jnp.where(i < dims[0], jnp.maximum(resting, row_max[i : i + size_x]), resting)
+    return resting
+
+
+def footprint_sum(heightmap: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
+    """(L, W) int32: sum of heights under the footprint of oriented dims (3,), for every corner cell."""
+    size_x, size_y = config.pallet_length, config.pallet_width
+    k = config.max_footprint
+    padded = _pad(heightmap, config)
+    row_sum = jnp.zeros((size_x + k - 1, size_y), jnp.int32)
+    for j in range(k):
+        row_sum += jnp.where(j < dims[1], padded[:, j : j + size_y], 0)
+    total = jnp.zeros((size_x, size_y), jnp.int32)
+    for i in range(k):
+        total += jnp.where(i < dims[0], row_sum[i : i + size_x], 0)
+    return total
+
+
+def geometric_feasible(resting: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
+    """(L, W) bool: the box lies inside the pallet and its top under the height limit."""
+    cells_x = jnp.arange(config.pallet_length)[:, None]
+    cells_y = jnp.arange(config.pallet_width)[None, :]
+    return (
+        (cells_x + dims[0] <= config.pallet_length)
+        & (cells_y + dims[1] <= config.pallet_width)
+        & (resting + dims[2] <= config.height_limit)
+    )
+
+
+def buffer_geometric_mask(
+    heightmap: jax.Array, buffer_dims: jax.Array, buffer_valid: jax.Array, config: EnvConfig
+) -> jax.Array:
+    """(N, 6, L, W) bool geometric mask alone: far cheaper than `buffer_masks`."""
+    oriented = all_orientations(buffer_dims).reshape(-1, 3)  # (N*6, 3)
+    geometric = jax.vmap(
+        lambda d: geometric_feasible(resting_height(heightmap, d, config), d, config)
+    )(oriented)
+    shape = (config.buffer_size, 6, config.pallet_length, config.pallet_width)
+    return geometric.reshape(shape) & buffer_valid[:, None, None, None]
+
+
+def support_rule(features: PlacementFeatures, dims: jax.Array) -> jax.Array:
+    """The paper's HeuristicsMask (after Zhao et al. 2021), (L, W) bool, geometric cells only.
+
+    Feasible if > 60 % of the base is supported with all 4 corners, > 80 % with at least 3, or > 95 %.
+    Integer arithmetic, so a ratio exactly at a threshold fails it, as the paper's strict '>' says.
+    """
+    area = dims[0] * dims[1]
+    percent = 100 * features.support_count
+    rule = (
+        ((percent > 60 * area) & (features.corner_count == 4))
+        | ((percent > 80 * area) & (features.corner_count >= 3))
+        | (percent > 95 * area)
+    )
+    return rule & features.geometric
+
+
+class BufferMasks(NamedTuple):
+    """Masks and resting heights for every (slot, orientation, x, y); each (N, 6, L, W)."""
+
+    geometric: jax.Array  # bool
+    support: jax.Array  # bool
+    com: jax.Array  # bool
+    resting_height: jax.Array  # int32, inches
+    footprint_sum: jax.Array  # int32
+
+
+def buffer_masks(
+    heightmap: jax.Array, buffer_dims: jax.Array, buffer_valid: jax.Array, config: EnvConfig
+) -> BufferMasks:
+    """All masks for the buffer: heightmap (L, W), buffer_dims (N, 3), buffer_valid (N,)."""
+    oriented = all_orientations(buffer_dims)  # (N, 6, 3)
+    flat = oriented.reshape(-1, 3)
+    features = jax.vmap(lambda d: placement_features(heightmap, d, config))(flat)
+    support = jax.vmap(support_rule)(features, flat)
+    shape = (config.buffer_size, 6, config.pallet_length, config.pallet_width)
+    valid = buffer_valid[:, None, None, None]
+    geometric = features.geometric.reshape(shape) & valid
+    return BufferMasks(
+        geometric=geometric,
+        support=support.reshape(shape) & valid,
+        com=(features.com_inside & features.geometric).reshape(shape) & valid,
+        resting_height=features.resting_height.reshape(shape),
+        footprint_sum=features.footprint_sum.reshape(shape),
+    )
+
+
+def footprint(corner_x: jax.Array, corner_y: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
+    """(L, W) bool cells covered by a box of oriented dims (3,) with its corner at (x, y)."""
+    cells_x = jnp.arange(config.pallet_length)[:, None]
+    cells_y = jnp.arange(config.pallet_width)[None, :]
+    return (
+        (cells_x >= corner_x)
+        & (cells_x < corner_x + dims[0])
+        & (cells_y >= corner_y)
+        & (cells_y < corner_y + dims[1])
+    )
