@@ -110,18 +110,27 @@ class Palletization:
         """Args:
         config: static sizes; validated on construction.
         params: default traced parameters (box masses); `reset` accepts others.
-        stability: "support", "com", or a StabilityJudge (the physics judge, say).
+        stability: "support", "com", "physics" (MJX, default PhysicsConfig), or any StabilityJudge
+          such as `physics.PhysicsJudge(config, physics_config)`.
         termination_mask: the mask under which "no placement left" ends an episode: one of
           "geometric", "support", "com", or a function Observation -> (N, 6, L, W) bool.
         """
         config.validate()
         params.validate()
         if isinstance(stability, str):
-            if stability not in ANALYTIC_JUDGES:
+            if stability == "physics":
+                # The one import against the data flow: physics builds on this module, so it is
+                # imported only when asked for. PhysicsJudge(config, ...) gives control of its settings.
+                from palletjax.physics import PhysicsJudge
+
+                stability = PhysicsJudge(config)
+            elif stability not in ANALYTIC_JUDGES:
                 raise ValueError(
-                    f"stability must be one of {sorted(ANALYTIC_JUDGES)} or a StabilityJudge, got {stability!r}"
+                    f"stability must be one of {sorted(ANALYTIC_JUDGES) + ['physics']} or a StabilityJudge, "
+                    f"got {stability!r}"
                 )
-            stability = ANALYTIC_JUDGES[stability]
+            else:
+                stability = ANALYTIC_JUDGES[stability]
         if isinstance(termination_mask, str) and termination_mask not in MASK_NAMES:
             raise ValueError(f"termination_mask must be one of {MASK_NAMES} or a callable, got {termination_mask!r}")
         self.config = config

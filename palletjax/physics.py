@@ -1,0 +1,626 @@
+"""Physics stability labels: batched MJX rollouts of local scenes, and a C MuJoCo reference.
+
+What is simulated (the design that makes MJX fast, see README "Physics"):
+  * free: the new box, plus the boxes that carry it (those under its footprint whose top is its
+    resting height, and what carries those, recursively), the highest `max_free - 1` of them;
+  * static: up to `max_static` other boxes within `neighbour_gap` of a free box (walls it can lean on,
+    carriers below the free ones); static geoms share the world body, so static-static pairs cost
+    nothing;
+  * absent: every other box;
+  * not simulated at all: cells that leave the pallet or the height limit (label 0), and, when
+    `skip_floor`, cells whose box rests on the floor (label 1: nothing under it can give way).
+The C reference (`reference_stability`) simulates every box free, with the same noise draws.
+
+Units: the environment's inches (and degrees) outside, SI (m, kg, s) inside the MuJoCo models.
+Quaternions are (w, x, y, z).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from palletjax import geometry
+from palletjax.env import Judgement
+from palletjax.types import EnvConfig, EnvState, Placement
+
+INCH = 0.0254  # m
+IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsConfig:
+    """Static physics settings: a change recompiles. Defaults follow the measured facts in anchors.md."""
+
+    timestep: float = 0.004  # s; 4 ms with 8 Newton iterations agreed with C MuJoCo off the knife edge
+    settle_time: float = 0.5  # s of simulated settling before the verdict
+    solver_iterations: int = 8  # Newton; 4 makes resting stacks jitter or explode
+    line_search_iterations: int = 8
+    friction: float = 0.5  # sliding friction coefficient, cardboard on cardboard and on the pallet
+    max_free: int = 4  # F: the new box plus at most F-1 carriers simulated free
+    max_static: int = 8  # S: static neighbours
+    neighbour_gap: float = 1.0  # in; boxes farther than this from every free box are left out
+    drop_height: float = 0.02  # in; the new box starts this far above its resting height
+    move_threshold: float = 0.5  # in; a box that moved farther is unstable
+    turn_threshold: float = 5.0  # deg; a box that turned farther is unstable
+    skip_floor: bool = True  # label floor placements stable without simulating them
+    num_draws: int = 1  # K noise draws per cell (1 = the paper's single draw)
+    hard_threshold: float = 0.5  # hard label = probability >= this
+    max_rollouts_per_call: int = 8192  # chunk size of one batched MJX call
+
+    def __post_init__(self) -> None:
+        checks = {
+            "timestep": (0.0005, 0.02),
+            "settle_time": (0.01, 5.0),
+            "solver_iterations": (1, 100),
+            "line_search_iterations": (1, 100),
+            "friction": (0.0, 5.0),
+            "max_free": (1, 32),
+            "max_static": (0, 64),
+            "neighbour_gap": (0.0, 25.0),
+            "drop_height": (0.0, 1.0),
+            "move_threshold": (0.0, 25.0),
+            "turn_threshold": (0.0, 180.0),
+            "num_draws": (1, 1024),
+            "hard_threshold": (0.0, 1.0),
+            "max_rollouts_per_call": (1, 10_000_000),
+        }
+        for name, (low, high) in checks.items():
+            value = getattr(self, name)
+            if not (low <= value <= high):
+                raise ValueError(f"PhysicsConfig.{name} must be in {low}..{high}, got {value!r}")
+
+    @property
+    def num_steps(self) -> int:
+        """Physics steps per rollout."""
+        return int(round(self.settle_time / self.timestep))
+
+
+@struct.dataclass
+class PhysicsParams:
+    """Traced noise parameters (the paper's): vmappable without recompiling."""
+
+    noise_xy_std: jax.Array | float = 0.05  # in, per axis, on the placed box's centre
+    noise_yaw_std: jax.Array | float = 5.0  # deg, about z
+
+
+class Noise(NamedTuple):
+    """One placement-noise draw per rollout."""
+
+    dx: jax.Array  # (...,) in
+    dy: jax.Array  # (...,) in
+    yaw: jax.Array  # (...,) rad
+
+
+def draw_noise(key: jax.Array, params: PhysicsParams, shape: tuple[int, ...] = ()) -> Noise:
+    """Placement noise: xy ~ N(0, noise_xy_std) in, yaw ~ N(0, noise_yaw_std) deg (returned in rad)."""
+    xy_key, yaw_key = jax.random.split(key)
+    dxy = jax.random.normal(xy_key, shape + (2,)) * params.noise_xy_std
+    yaw = jax.random.normal(yaw_key, shape) * jnp.deg2rad(params.noise_yaw_std)
+    return Noise(dxy[..., 0], dxy[..., 1], yaw)
+
+
+def cell_noise(key: jax.Array, pair: jax.Array, cell: jax.Array, num_draws: int, params: PhysicsParams) -> Noise:
+    """The K draws of (state-box pair, flat cell): the same wherever and however they are batched."""
+    cell_key = jax.random.fold_in(jax.random.fold_in(key, pair), cell)
+    return draw_noise(cell_key, params, (num_draws,))
+
+
+def yaw_quaternion(yaw: jax.Array) -> jax.Array:
+    """(...,) rad -> (..., 4) rotation about z."""
+    half = 0.5 * yaw
+    zero = jnp.zeros_like(half)
+    return jnp.stack([jnp.cos(half), zero, zero, jnp.sin(half)], axis=-1)
+
+
+def quaternion_multiply(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Hamilton product of (..., 4) quaternions."""
+    aw, ax, ay, az = jnp.moveaxis(a, -1, 0)
+    bw, bx, by, bz = jnp.moveaxis(b, -1, 0)
+    return jnp.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def rotation_angle(a: jax.Array, b: jax.Array) -> jax.Array:
+    """(...,) deg: the angle of the rotation taking unit quaternion a to b."""
+    dot = jnp.abs(jnp.sum(a * b, axis=-1)) / (jnp.linalg.norm(a, axis=-1) * jnp.linalg.norm(b, axis=-1))
+    return jnp.rad2deg(2.0 * jnp.arccos(jnp.clip(dot, 0.0, 1.0)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenes
+# ---------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class Scene:
+    """One rollout's boxes, in the environment's units (inches). Slot 0 of `free` is the new box."""
+
+    free_half_size: jax.Array  # (F, 3) in
+    free_position: jax.Array  # (F, 3) in, centre
+    free_quaternion: jax.Array  # (F, 4)
+    free_mass: jax.Array  # (F,) kg
+    free_index: jax.Array  # (F,) int32 placed-box index; -1 for the new box, -2 for an unused slot
+    static_half_size: jax.Array  # (S, 3) in
+    static_position: jax.Array  # (S, 3) in
+    static_quaternion: jax.Array  # (S, 4)
+    static_active: jax.Array  # (S,) bool
+
+    @property
+    def free_active(self) -> jax.Array:
+        """(F,) bool."""
+        return self.free_index > -2
+
+
+def _aabb_gap(lo_a: jax.Array, hi_a: jax.Array, lo_b: jax.Array, hi_b: jax.Array) -> jax.Array:
+    """Largest per-axis separation between boxes (..., 3); <= 0 where they touch or overlap."""
+    return jnp.max(jnp.maximum(lo_b - hi_a, lo_a - hi_b), axis=-1)
+
+
+def carriers(state: EnvState, corner: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
+    """(B,) bool: placed boxes that carry a box at corner (3,) with dims (3,), directly or through others."""
+    lo = state.placed_corner
+    hi = state.placed_corner + state.placed_dims
+    valid = jnp.arange(config.num_boxes) < state.num_placed
+
+    def overlap_xy(lo_a, hi_a, lo_b, hi_b):
+        return jnp.all((jnp.minimum(hi_a, hi_b) - jnp.maximum(lo_a, lo_b))[..., :2] > 0, axis=-1)
+
+    direct = valid & (hi[:, 2] == corner[2]) & overlap_xy(lo, hi, corner, corner + dims)
+    # carries[i, j]: box j carries box i.
+    carries = (
+        valid[:, None]
+        & valid[None, :]
+        & (hi[None, :, 2] == lo[:, None, 2])
+        & overlap_xy(lo[:, None], hi[:, None], lo[None, :], hi[None, :])
+    )
+    depth = config.height_limit // max(1, min(min(size) for size in config.box_sizes)) + 1
+    closure = direct
+    for _ in range(depth):
+        closure = closure | jnp.any(carries & closure[:, None], axis=0)
+    return closure
+
+
+def _top(score: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
+    """The k best of (B,) scores: (k,) bool used (score finite) and (k,) int32 index, any k >= 0."""
+    padded = jnp.concatenate([score, jnp.full((max(0, k - score.shape[0]),), -jnp.inf)])
+    if k == 0:
+        return jnp.zeros((0,), bool), jnp.zeros((0,), jnp.int32)
+    best, index = jax.lax.top_k(padded, k)
+    return jnp.isfinite(best), jnp.minimum(index, score.shape[0] - 1).astype(jnp.int32)
+
+
+def local_scene(
+    state: EnvState,
+    corner: jax.Array,
+    dims: jax.Array,
+    mass: jax.Array,
+    noise: Noise,
+    env_config: EnvConfig,
+    config: PhysicsConfig,
+) -> Scene:
+    """The simulated neighbourhood of a new box of oriented dims (3,) at corner (3,) (inches).
+
+    The new box gets the noise (its centre shifted by (dx, dy), turned by yaw) and starts
+    `drop_height` above its resting height; placed boxes sit at their settled poses.
+    """
+    num_free, num_static = config.max_free, config.max_static
+    num_boxes = env_config.num_boxes
+    valid = jnp.arange(num_boxes) < state.num_placed
+    lo = state.placed_corner.astype(jnp.float32)
+    hi = lo + state.placed_dims.astype(jnp.float32)
+    bottom = lo[:, 2]
+
+    carried = carriers(state, corner, dims, env_config)
+    # Free: the highest carriers (they move first when the new box pushes); ties by index.
+    free_score = jnp.where(carried, bottom * num_boxes + jnp.arange(num_boxes), -jnp.inf)
+    free_used, free_pick = _top(free_score, num_free - 1)
+    is_free = jnp.zeros((num_boxes,), bool).at[free_pick].max(free_used)
+
+    new_lo = corner.astype(jnp.float32)
+    new_hi = new_lo + dims.astype(jnp.float32)
+    # Static: the nearest other boxes within the gap of the new box or any free carrier.
+    gap_new = _aabb_gap(new_lo, new_hi, lo, hi)  # (B,)
+    gap_free = _aabb_gap(lo[free_pick][:, None], hi[free_pick][:, None], lo[None], hi[None])  # (F-1, B)
+    gap_free = jnp.where(free_used[:, None], gap_free, jnp.inf)
+    gap = jnp.minimum(gap_new, jnp.min(gap_free, axis=0, initial=jnp.inf))
+    static_candidate = valid & ~is_free & (gap <= config.neighbour_gap)
+    static_score = jnp.where(static_candidate, -gap - 1e-3 * jnp.arange(num_boxes) / num_boxes, -jnp.inf)
+    static_active, static_pick = _top(static_score, num_static)
+
+    half = state.placed_dims.astype(jnp.float32) / 2.0
+    new_half = dims.astype(jnp.float32) / 2.0
+    new_centre = new_lo + new_half + jnp.array([0.0, 0.0, config.drop_height])
+    new_centre = new_centre + jnp.stack([noise.dx, noise.dy, jnp.zeros_like(noise.dx)])
+
+    free_half = jnp.concatenate([new_half[None], half[free_pick]])
+    free_position = jnp.concatenate([new_centre[None], state.placed_position[free_pick]])
+    free_quaternion = jnp.concatenate([yaw_quaternion(noise.yaw)[None], state.placed_quaternion[free_pick]])
+    free_mass = jnp.concatenate([jnp.reshape(mass, (1,)), state.placed_masses[free_pick]])
+    free_index = jnp.concatenate([jnp.array([-1], jnp.int32), jnp.where(free_used, free_pick, -2)])
+    # Unused free slots: small boxes resting on the floor far from the pallet, one per metre.
+    far = 1000.0 + 40.0 * jnp.arange(num_free, dtype=jnp.float32)
+    unused_position = jnp.stack([far, jnp.zeros_like(far), jnp.full_like(far, 1.0)], axis=-1)
+    active = free_index > -2
+    free_half = jnp.where(active[:, None], free_half, 1.0)
+    free_position = jnp.where(active[:, None], free_position, unused_position)
+    free_quaternion = jnp.where(active[:, None], free_quaternion, jnp.array(IDENTITY_QUATERNION))
+    free_mass = jnp.where(active, free_mass, 1.0)
+
+    # Unused static slots: far below the floor (static geoms never touch the floor or each other).
+    static_far = jnp.stack(
+        [-1000.0 - 40.0 * jnp.arange(num_static, dtype=jnp.float32),
+         jnp.zeros((num_static,)), jnp.full((num_static,), -1000.0)], axis=-1
+    )  # fmt: skip
+    static_half = jnp.where(static_active[:, None], half[static_pick], 1.0)
+    static_position = jnp.where(static_active[:, None], state.placed_position[static_pick], static_far)
+    static_quaternion = jnp.where(
+        static_active[:, None], state.placed_quaternion[static_pick], jnp.array(IDENTITY_QUATERNION)
+    )
+    return Scene(
+        free_half_size=free_half,
+        free_position=free_position,
+        free_quaternion=free_quaternion,
+        free_mass=free_mass,
+        free_index=free_index,
+        static_half_size=static_half,
+        static_position=static_position,
+        static_quaternion=static_quaternion,
+        static_active=static_active,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# MJX rollouts
+# ---------------------------------------------------------------------------------------------
+
+
+def scene_xml(num_free: int, num_static: int, config: PhysicsConfig) -> str:
+    """MJCF for F free boxes, S static boxes on the world body and the floor; sizes set per rollout."""
+    parts = [
+        "<mujoco model='palletjax-scene'>",
+        f"<option timestep='{config.timestep}' iterations='{config.solver_iterations}' "
+        f"ls_iterations='{config.line_search_iterations}' solver='Newton' cone='pyramidal' "
+        "jacobian='dense'><flag eulerdamp='disable'/></option>",
+        f"<default><geom friction='{config.friction} 0.005 0.0001' condim='3'/></default>",
+        "<worldbody><geom name='floor' type='plane' size='0 0 1'/>",
+    ]
+    for s in range(num_static):
+        parts.append(f"<geom name='static{s}' type='box' size='0.01 0.01 0.01' pos='{-20 - s} 0 -20'/>")
+    for f in range(num_free):
+        parts.append(
+            f"<body name='free{f}' pos='{20 + f} 0 1'><freejoint/>"
+            "<geom type='box' size='0.05 0.05 0.05' mass='1'/></body>"
+        )
+    parts.append("</worldbody></mujoco>")
+    return "".join(parts)
+
+
+@functools.lru_cache(maxsize=16)
+def scene_model(num_free: int, num_static: int, config: PhysicsConfig) -> tuple[mujoco.MjModel, mjx.Model]:
+    """The compiled C model and its MJX copy for a scene layout (cached per layout and config)."""
+    model = mujoco.MjModel.from_xml_string(scene_xml(num_free, num_static, config))
+    return model, mjx.put_model(model)
+
+
+def _box_inertia(half: jax.Array, mass: jax.Array) -> jax.Array:
+    """(..., 3) half sizes (m), (...,) kg -> (..., 3) principal inertia of a solid box."""
+    squared = half**2
+    return mass[..., None] / 3.0 * jnp.stack(
+        [squared[..., 1] + squared[..., 2], squared[..., 0] + squared[..., 2], squared[..., 0] + squared[..., 1]],
+        axis=-1,
+    )
+
+
+def _scene_model(model: mjx.Model, scene: Scene) -> mjx.Model:
+    """The MJX model with this scene's sizes, static poses, masses and inertias (SI)."""
+    free_half = scene.free_half_size * INCH
+    inertia = _box_inertia(free_half, scene.free_mass)
+    geom_size = jnp.concatenate([model.geom_size[:1], scene.static_half_size * INCH, free_half])
+    num_static = scene.static_half_size.shape[0]
+    geom_pos = model.geom_pos.at[1 : 1 + num_static].set(scene.static_position * INCH)
+    geom_quat = model.geom_quat.at[1 : 1 + num_static].set(scene.static_quaternion)
+    body_mass = model.body_mass.at[1:].set(scene.free_mass)
+    body_inertia = model.body_inertia.at[1:].set(inertia)
+    # As mj_setConst computes them for a free box at rest: [1/m, mean(1/I)].
+    invweight = jnp.stack([1.0 / scene.free_mass, jnp.mean(1.0 / inertia, axis=-1)], axis=-1)
+    body_invweight0 = model.body_invweight0.at[1:].set(invweight)
+    rbound = jnp.linalg.norm(geom_size, axis=-1).at[0].set(0.0)
+    return model.replace(
+        geom_size=geom_size,
+        geom_pos=geom_pos,
+        geom_quat=geom_quat,
+        geom_rbound=rbound,
+        body_mass=body_mass,
+        body_inertia=body_inertia,
+        body_invweight0=body_invweight0,
+    )
+
+
+class Rollout(NamedTuple):
+    stable: jax.Array  # () bool: every active free box within the move and turn thresholds
+    position: jax.Array  # (F, 3) in, settled centres
+    quaternion: jax.Array  # (F, 4), settled orientations
+
+
+def simulate(scene: Scene, config: PhysicsConfig) -> Rollout:
+    """Settle one scene in MJX for `config.num_steps` steps and judge it. vmap for batches."""
+    num_free, num_static = scene.free_half_size.shape[0], scene.static_half_size.shape[0]
+    _, base = scene_model(num_free, num_static, config)
+    model = _scene_model(base, scene)
+    qpos = jnp.concatenate([scene.free_position * INCH, scene.free_quaternion], axis=-1).reshape(-1)
+    data = mjx.make_data(model).replace(qpos=qpos)
+
+    def body(data, _):
+        return mjx.step(model, data), None
+
+    data, _ = jax.lax.scan(body, data, None, length=config.num_steps)
+    final = data.qpos.reshape(num_free, 7)
+    position = final[:, :3] / INCH
+    quaternion = final[:, 3:] / jnp.linalg.norm(final[:, 3:], axis=-1, keepdims=True)
+    moved = jnp.linalg.norm(position - scene.free_position, axis=-1)
+    turned = rotation_angle(scene.free_quaternion, quaternion)
+    ok = (moved < config.move_threshold) & (turned < config.turn_threshold) & jnp.all(jnp.isfinite(final), -1)
+    stable = jnp.all(ok | ~scene.free_active)
+    return Rollout(stable, position, quaternion)
+
+
+# ---------------------------------------------------------------------------------------------
+# Labels
+# ---------------------------------------------------------------------------------------------
+
+
+class CellPlan(NamedTuple):
+    """Which cells of a (state, box) pair need simulation, and the answer for those that do not."""
+
+    simulate: jax.Array  # (L, W) bool
+    decided: jax.Array  # (L, W) float32, the probability of cells not simulated
+    resting_height: jax.Array  # (L, W) int32
+
+
+def plan_cells(state: EnvState, dims: jax.Array, env_config: EnvConfig, config: PhysicsConfig) -> CellPlan:
+    """Cells off the pallet or over the height limit are 0; floor cells 1 when `skip_floor`."""
+    resting = geometry.resting_height(state.heightmap, dims, env_config)
+    feasible = geometry.geometric_feasible(resting, dims, env_config)
+    floor = (resting == 0) if config.skip_floor else jnp.zeros_like(feasible)
+    return CellPlan(
+        simulate=feasible & ~floor,
+        decided=jnp.where(feasible & floor, 1.0, 0.0).astype(jnp.float32),
+        resting_height=resting,
+    )
+
+
+def _cell_rollouts(
+    key: jax.Array,
+    states: EnvState,
+    dims: jax.Array,
+    masses: jax.Array,
+    pair: jax.Array,
+    cell: jax.Array,
+    env_config: EnvConfig,
+    config: PhysicsConfig,
+    params: PhysicsParams,
+) -> jax.Array:
+    """(M,) pairs and flat cells -> (M, K) bool stable, one rollout per (cell, draw)."""
+
+    def one(pair_index, cell_index):
+        state = jax.tree.map(lambda leaf: leaf[pair_index], states)
+        box = dims[pair_index]
+        x, y = cell_index // env_config.pallet_width, cell_index % env_config.pallet_width
+        resting = geometry.resting_height(state.heightmap, box, env_config)[x, y]
+        corner = jnp.stack([x, y, resting])
+        noise = cell_noise(key, pair_index, cell_index, config.num_draws, params)
+
+        def draw(dx, dy, yaw):
+            scene = local_scene(state, corner, box, masses[pair_index], Noise(dx, dy, yaw), env_config, config)
+            return simulate(scene, config).stable
+
+        return jax.vmap(draw)(noise.dx, noise.dy, noise.yaw)
+
+    return jax.vmap(one)(pair, cell)
+
+
+class Labels(NamedTuple):
+    probability: jax.Array  # (P, L, W) float32, stable fraction over K draws
+    hard: jax.Array  # (P, L, W) bool, probability >= hard_threshold
+    simulated: jax.Array  # (P, L, W) bool, cells that were simulated (the rest decided analytically)
+    num_draws: int  # K
+
+
+class Labeller:
+    """Labels every cell of many (state, oriented box) pairs: compiled once per chunk size."""
+
+    def __init__(self, env_config: EnvConfig, config: PhysicsConfig = PhysicsConfig(), params: PhysicsParams = PhysicsParams()):
+        self.env_config = env_config
+        self.config = config
+        self.params = params
+        self._plan = jax.jit(jax.vmap(lambda s, d: plan_cells(s, d, env_config, config)))
+        self._rollouts = jax.jit(
+            lambda key, states, dims, masses, pair, cell: _cell_rollouts(
+                key, states, dims, masses, pair, cell, env_config, config, params
+            )
+        )
+
+    def label(self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array) -> Labels:
+        """Args:
+          key: PRNG key; draws depend on (key, pair index, cell) only.
+          states: batched EnvState (P, ...).
+          dims: (P, 3) int32 oriented box dims (inches).
+          masses: (P,) float32 kg.
+        Returns: Labels with (P, L, W) arrays.
+        """
+        dims = jnp.asarray(dims, jnp.int32)
+        masses = jnp.asarray(masses, jnp.float32)
+        plan = self._plan(states, dims)
+        to_simulate = np.asarray(plan.simulate)
+        pair, x, y = np.nonzero(to_simulate)
+        cell = x * self.env_config.pallet_width + y
+        num_cells = len(pair)
+        draws = self.config.num_draws
+        chunk = max(1, self.config.max_rollouts_per_call // draws)
+        results = []
+        for begin in range(0, num_cells, chunk):
+            size = min(chunk, num_cells - begin)
+            padded = _bucket(size, chunk)  # few distinct shapes: few compilations
+            pair_chunk = np.zeros(padded, np.int32)
+            cell_chunk = np.zeros(padded, np.int32)
+            pair_chunk[:size] = pair[begin : begin + size]
+            cell_chunk[:size] = cell[begin : begin + size]
+            stable = self._rollouts(key, states, dims, masses, jnp.asarray(pair_chunk), jnp.asarray(cell_chunk))
+            results.append(np.asarray(stable)[:size])
+        probability = np.asarray(plan.decided).copy()
+        if num_cells:
+            probability[pair, x, y] = np.concatenate(results).mean(axis=1)
+        probability = jnp.asarray(probability)
+        return Labels(probability, probability >= self.config.hard_threshold, jnp.asarray(to_simulate), draws)
+
+
+def _bucket(size: int, chunk: int) -> int:
+    """Round up to a power of two (at most `chunk`) so chunk shapes repeat."""
+    return min(chunk, 1 << max(0, (size - 1).bit_length()))
+
+
+def label_placements(
+    key: jax.Array,
+    state: EnvState,
+    dims: jax.Array,
+    mass: float,
+    env_config: EnvConfig,
+    config: PhysicsConfig = PhysicsConfig(),
+    params: PhysicsParams = PhysicsParams(),
+) -> Labels:
+    """Stability probability over K draws, and the hard label, of every cell for one state and box.
+
+    dims: (3,) oriented (l, w, h) inches; mass: kg. Returns Labels with (L, W) arrays.
+    """
+    labeller = Labeller(env_config, config, params)
+    batched = jax.tree.map(lambda leaf: jnp.asarray(leaf)[None], state)
+    labels = labeller.label(key, batched, jnp.asarray(dims)[None], jnp.asarray([mass]))
+    return Labels(labels.probability[0], labels.hard[0], labels.simulated[0], labels.num_draws)
+
+
+# ---------------------------------------------------------------------------------------------
+# The environment's physics judge
+# ---------------------------------------------------------------------------------------------
+
+
+class PhysicsJudge:
+    """A StabilityJudge that settles the chosen placement once in MJX and writes poses back."""
+
+    def __init__(self, env_config: EnvConfig, config: PhysicsConfig = PhysicsConfig(), params: PhysicsParams = PhysicsParams()):
+        self.env_config = env_config
+        self.config = config
+        self.params = params
+
+    def __call__(self, key, candidate: EnvState, placement: Placement, features) -> Judgement:
+        del features
+        index = candidate.num_placed - 1
+        before = candidate.replace(num_placed=index)
+        mass = candidate.placed_masses[index]
+        noise = draw_noise(key, self.params)
+        scene = local_scene(before, placement.corner, placement.dims, mass, noise, self.env_config, self.config)
+        rollout = simulate(scene, self.config)
+        target = jnp.where(scene.free_index == -1, index, scene.free_index)  # new box -> its slot
+        target = jnp.where(scene.free_active, target, self.env_config.num_boxes)  # unused -> dropped
+        position = candidate.placed_position.at[target].set(rollout.position, mode="drop")
+        quaternion = candidate.placed_quaternion.at[target].set(rollout.quaternion, mode="drop")
+        return Judgement(rollout.stable, position, quaternion)
+
+
+# ---------------------------------------------------------------------------------------------
+# The C MuJoCo reference: every box free
+# ---------------------------------------------------------------------------------------------
+
+
+def full_scene_xml(
+    half_sizes: np.ndarray, positions: np.ndarray, quaternions: np.ndarray, masses: np.ndarray, config: PhysicsConfig
+) -> str:
+    """MJCF with every box a free body at its pose (SI). half_sizes, positions: (n, 3) in."""
+    parts = [
+        "<mujoco model='palletjax-reference'>",
+        f"<option timestep='{config.timestep}' iterations='{config.solver_iterations}' "
+        f"ls_iterations='{config.line_search_iterations}' solver='Newton' cone='pyramidal'>"
+        "<flag eulerdamp='disable'/></option>",
+        f"<default><geom friction='{config.friction} 0.005 0.0001' condim='3'/></default>",
+        "<worldbody><geom name='floor' type='plane' size='0 0 1'/>",
+    ]
+    for i, (half, position, quaternion, mass) in enumerate(zip(half_sizes, positions, quaternions, masses)):
+        h = half * INCH
+        p = position * INCH
+        parts.append(
+            f"<body name='box{i}' pos='{p[0]:.9g} {p[1]:.9g} {p[2]:.9g}' "
+            f"quat='{quaternion[0]:.9g} {quaternion[1]:.9g} {quaternion[2]:.9g} {quaternion[3]:.9g}'>"
+            f"<freejoint/><geom type='box' size='{h[0]:.9g} {h[1]:.9g} {h[2]:.9g}' mass='{mass:.9g}'/></body>"
+        )
+    parts.append("</worldbody></mujoco>")
+    return "".join(parts)
+
+
+def reference_stability(
+    state: EnvState,
+    dims: np.ndarray,
+    mass: float,
+    cells: np.ndarray,
+    noise: Noise,
+    env_config: EnvConfig,
+    config: PhysicsConfig,
+) -> np.ndarray:
+    """C MuJoCo, every placed box free: stable (M, K) bool for cells (M, 2) under noise (M, K) draws.
+
+    state is one unbatched EnvState; the new box of oriented dims (3,) rests at each cell's resting
+    height plus `drop_height`, shifted and turned by the given draws (the MJX path's draws replay).
+    """
+    count = int(state.num_placed)
+    dims = np.asarray(dims, np.int64)
+    half = np.asarray(state.placed_dims, np.float64)[:count] / 2.0
+    positions = np.asarray(state.placed_position, np.float64)[:count]
+    quaternions = np.asarray(state.placed_quaternion, np.float64)[:count]
+    masses = np.asarray(state.placed_masses, np.float64)[:count]
+    resting = np.asarray(geometry.resting_height(jnp.asarray(state.heightmap), jnp.asarray(dims), env_config))
+    xml = full_scene_xml(
+        np.concatenate([half, dims[None] / 2.0]),
+        np.concatenate([positions, np.zeros((1, 3))]),
+        np.concatenate([quaternions, np.array([IDENTITY_QUATERNION])]),
+        np.concatenate([masses, [mass]]),
+        config,
+    )
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    qpos0 = model.qpos0.copy()
+    dx, dy, yaw = (np.asarray(v, np.float64) for v in noise)
+    cells = np.asarray(cells)
+    stable = np.zeros(dx.shape, bool)
+    for m, (x, y) in enumerate(cells):
+        for k in range(dx.shape[1]):
+            centre = np.array([x, y, resting[x, y]], np.float64) + dims / 2.0
+            centre += np.array([dx[m, k], dy[m, k], config.drop_height])
+            qpos = qpos0.copy()
+            qpos[7 * count : 7 * count + 3] = centre * INCH
+            qpos[7 * count + 3 : 7 * count + 7] = [np.cos(yaw[m, k] / 2), 0.0, 0.0, np.sin(yaw[m, k] / 2)]
+            mujoco.mj_resetData(model, data)
+            data.qpos[:] = qpos
+            for _ in range(config.num_steps):
+                mujoco.mj_step(model, data)
+            final = data.qpos.reshape(-1, 7)
+            start = qpos.reshape(-1, 7)
+            moved = np.linalg.norm(final[:, :3] - start[:, :3], axis=-1) / INCH
+            dot = np.abs(np.sum(final[:, 3:] * start[:, 3:], axis=-1)) / np.linalg.norm(final[:, 3:], axis=-1)
+            turned = np.rad2deg(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
+            ok = (moved < config.move_threshold) & (turned < config.turn_threshold) & np.all(np.isfinite(final), -1)
+            stable[m, k] = bool(np.all(ok))
+    return stable

@@ -1,0 +1,335 @@
+"""Placement geometry and the analytic masks on hand-built scenes, every number computed by hand.
+
+Scenes are heightmaps written directly; the box is the paper's 10x8x6 (size 0) in orientation 0
+unless a test says otherwise, so its footprint is 10 cells along x by 8 along y (80 cells) and its
+centre is (x + 5, y + 4). Each scene is checked twice: through `placement_features` / `support_rule`
+and through the observation masks of `Palletization.observe`.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from numpy.lib.stride_tricks import sliding_window_view
+
+from conftest import PAPER_CONFIG, reference_masks, with_boxes, with_heightmap
+from palletjax import geometry
+from palletjax.env import Palletization
+from palletjax.types import EnvConfig
+
+BOX = (10, 8, 6)  # paper size 0, orientation 0: (l, w, h) along (x, y, z)
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _features_and_rule(heightmap, dims, config):
+    features = geometry.placement_features(heightmap, dims, config)
+    return features, geometry.support_rule(features, dims)
+
+
+def facts(heightmap, x, y, dims=BOX, config=PAPER_CONFIG) -> dict:
+    """Python values of every feature at corner cell (x, y) for oriented `dims`."""
+    features, rule = _features_and_rule(jnp.asarray(heightmap, jnp.int32), jnp.asarray(dims, jnp.int32), config)
+    return {
+        "resting": int(features.resting_height[x, y]),
+        "support": int(features.support_count[x, y]),
+        "corners": int(features.corner_count[x, y]),
+        "com": bool(features.com_inside[x, y]),
+        "geometric": bool(features.geometric[x, y]),
+        "rule": bool(rule[x, y]),
+    }
+
+
+_PAPER_ENV = Palletization(PAPER_CONFIG)
+_observe_paper = jax.jit(_PAPER_ENV.observe)
+_BASE_STATE = with_boxes(_PAPER_ENV.initial_state(jax.random.PRNGKey(0)), [0] * PAPER_CONFIG.num_boxes)
+
+
+def observed(heightmap):
+    """Observation of the paper env with a 10x8x6 box in its one slot on `heightmap`."""
+    return _observe_paper(with_heightmap(_BASE_STATE, heightmap))
+
+
+def mask_values(observation, x, y, orientation=0) -> tuple[bool, bool, bool]:
+    """(geometric, support, com) mask entries of slot 0 at (orientation, x, y)."""
+    return (
+        bool(observation.geometric_mask[0, orientation, x, y]),
+        bool(observation.support_mask[0, orientation, x, y]),
+        bool(observation.com_mask[0, orientation, x, y]),
+    )
+
+
+def empty() -> np.ndarray:
+    return np.zeros((25, 25), np.int32)
+
+
+# -- orientations and footprints -----------------------------------------------------------------
+
+
+def test_all_orientations_are_the_six_permutations_in_order():
+    oriented = np.asarray(geometry.all_orientations(jnp.array([10, 8, 6])))
+    expected = [[10, 8, 6], [10, 6, 8], [8, 10, 6], [8, 6, 10], [6, 10, 8], [6, 8, 10]]
+    np.testing.assert_array_equal(oriented, expected)
+    for orientation in range(6):
+        np.testing.assert_array_equal(
+            geometry.oriented_dims(jnp.array([10, 8, 6]), jnp.int32(orientation)), expected[orientation]
+        )
+
+
+def test_footprint_covers_exactly_the_box_cells():
+    covered = np.asarray(geometry.footprint(jnp.int32(2), jnp.int32(20), jnp.array([3, 5, 1]), PAPER_CONFIG))
+    expected = np.zeros((25, 25), bool)
+    expected[2:5, 20:25] = True
+    np.testing.assert_array_equal(covered, expected)
+
+
+def test_resting_height_and_footprint_sum_equal_brute_force():
+    heightmap = np.random.default_rng(0).integers(0, 12, (25, 25)).astype(np.int32)
+    dims = np.array([6, 4, 4])
+    resting = np.asarray(geometry.resting_height(jnp.asarray(heightmap), jnp.asarray(dims), PAPER_CONFIG))
+    summed = np.asarray(geometry.footprint_sum(jnp.asarray(heightmap), jnp.asarray(dims), PAPER_CONFIG))
+    for x in range(25 - 6 + 1):
+        for y in range(25 - 4 + 1):
+            assert resting[x, y] == heightmap[x : x + 6, y : y + 4].max()
+            assert summed[x, y] == heightmap[x : x + 6, y : y + 4].sum()
+
+
+def test_resting_height_is_the_max_under_the_footprint():
+    heightmap = empty()
+    heightmap[3, 4] = 7  # a single tall cell
+    heightmap[5:8, 5:8] = 2
+    # Corner (0, 0): footprint x 0..9, y 0..7 holds the 7 at (3, 4) -> rests at 7, 1 cell supported.
+    assert facts(heightmap, 0, 0)["resting"] == 7
+    assert facts(heightmap, 0, 0)["support"] == 1
+    # Corner (4, 0): x 4..13 misses (3, 4) but covers the 2s at x 5..7, y 5..7 -> rests at 2, 9 cells.
+    assert facts(heightmap, 4, 0)["resting"] == 2
+    assert facts(heightmap, 4, 0)["support"] == 9
+    # Corner (4, 8): y 8..15 misses both -> floor.
+    assert facts(heightmap, 4, 8)["resting"] == 0
+
+
+# -- full support on the floor -------------------------------------------------------------------
+
+
+def test_floor_is_fully_supported_and_every_rule_accepts():
+    for x, y in [(0, 0), (7, 9), (15, 17)]:
+        assert facts(empty(), x, y) == {
+            "resting": 0, "support": 80, "corners": 4, "com": True, "geometric": True, "rule": True,
+        }  # fmt: skip
+        assert mask_values(observed(empty()), x, y) == (True, True, True)
+
+
+def test_on_an_empty_pallet_all_three_masks_equal_the_in_pallet_cells():
+    observation = observed(empty())
+    oriented = [(10, 8, 6), (10, 6, 8), (8, 10, 6), (8, 6, 10), (6, 10, 8), (6, 8, 10)]
+    for orientation, (box_l, box_w, _) in enumerate(oriented):
+        expected = np.zeros((25, 25), bool)
+        expected[: 25 - box_l + 1, : 25 - box_w + 1] = True
+        for name in ("geometric_mask", "support_mask", "com_mask"):
+            np.testing.assert_array_equal(np.asarray(getattr(observation, name)[0, orientation]), expected, name)
+    assert int(observation.geometric_mask[0, 0].sum()) == 16 * 18
+
+
+# -- overhang off a tower ------------------------------------------------------------------------
+
+
+def tower_scene() -> np.ndarray:
+    """A 10 x 8 tower, 6 in tall, on x 5..14, y 5..12: the box's own footprint, so an x shift of s
+    leaves 10 - s rows (8 cells each) on the tower; the tower's +x edge is at x = 15."""
+    heightmap = empty()
+    heightmap[5:15, 5:13] = 6
+    return heightmap
+
+
+@pytest.mark.parametrize(
+    "shift, support, corners, rule, com",
+    [
+        (0, 80, 4, True, True),  # exactly on the tower
+        (1, 72, 2, False, True),  # 90 % but only the 2 corners at x = 6: > 80 % needs 3
+        (3, 56, 2, False, True),  # 70 %, 2 corners; centre x 13 < 15
+        (4, 48, 2, False, True),  # 60 %: centre x 14 strictly inside
+        (5, 40, 2, False, False),  # half off: centre x 15 exactly on the edge counts as outside
+        (6, 32, 2, False, False),  # centre x 16 past the edge
+    ],
+)
+def test_overhang_off_a_tower(shift, support, corners, rule, com):
+    heightmap = tower_scene()
+    x, y = 5 + shift, 5
+    assert facts(heightmap, x, y) == {
+        "resting": 6, "support": support, "corners": corners, "com": com, "geometric": True, "rule": rule,
+    }  # fmt: skip
+    assert mask_values(observed(heightmap), x, y) == (True, rule, com)
+
+
+def test_centre_on_the_support_boundary_along_y_is_outside():
+    heightmap = empty()
+    heightmap[5:15, 5:13] = 6  # tower's +y edge at y = 13
+    # Box centre y = y0 + 4: y0 = 9 puts it on the edge, y0 = 8 one inch inside.
+    assert facts(heightmap, 5, 9)["com"] is False
+    assert facts(heightmap, 5, 8)["com"] is True
+    # And the -x edge of the tower (x = 5): corner x = 0 puts the centre at 5.
+    assert facts(heightmap, 0, 5)["com"] is False
+    assert facts(heightmap, 1, 5)["com"] is True
+
+
+def test_com_margin_moves_the_boundary_inwards():
+    config = EnvConfig(com_margin=1.0)
+    heightmap = tower_scene()
+    # Centre 1 inch inside the edge (shift 4) is not more than 1 inch inside; 2 inches (shift 3) is.
+    assert facts(heightmap, 9, 5, config=config)["com"] is False
+    assert facts(heightmap, 8, 5, config=config)["com"] is True
+    assert facts(heightmap, 9, 5)["com"] is True  # the default margin 0 accepts it
+
+
+# -- bridges across two towers -------------------------------------------------------------------
+
+
+def test_bridge_across_two_wide_towers_is_accepted():
+    heightmap = empty()
+    heightmap[2:6, 3:11] = 4  # tower A: x 2..5, y 3..10
+    heightmap[8:12, 3:11] = 4  # tower B: x 8..11; the gap x 6..7 stays at 0
+    # Box at (2, 3): footprint x 2..11, y 3..10. Supported 4*8 + 4*8 = 64 cells (80 %), all 4 corners
+    # on a tower: > 60 % with 4 corners passes. Centre (7, 7) in the hull [2, 12] x [3, 11].
+    assert facts(heightmap, 2, 3) == {
+        "resting": 4, "support": 64, "corners": 4, "com": True, "geometric": True, "rule": True,
+    }  # fmt: skip
+    assert mask_values(observed(heightmap), 2, 3) == (True, True, True)
+
+
+def test_bridge_across_two_narrow_towers_is_exactly_sixty_percent_and_rejected():
+    heightmap = empty()
+    heightmap[2:5, 3:11] = 4  # 3 wide
+    heightmap[9:12, 3:11] = 4  # 3 wide, gap x 5..8
+    # 48 of 80 cells = 60 % exactly: the paper's strict '>' rejects even with all 4 corners.
+    assert facts(heightmap, 2, 3) == {
+        "resting": 4, "support": 48, "corners": 4, "com": True, "geometric": True, "rule": False,
+    }  # fmt: skip
+    assert mask_values(observed(heightmap), 2, 3) == (True, False, True)
+
+
+# -- the issue's case: big box centred on a small tower --------------------------------------------
+
+
+def test_big_box_centred_on_a_small_tower_support_rejects_com_accepts():
+    heightmap = empty()
+    heightmap[10:16, 10:16] = 6  # a 6x6x6 box on x 10..15, y 10..15, centre (13, 13)
+    # The 10x8 footprint centred on it: corner (13 - 5, 13 - 4) = (8, 9), footprint x 8..17, y 9..16.
+    # 36 of 80 cells (45 %) supported, none of the 4 corners; the centre (13, 13) is strictly inside.
+    assert facts(heightmap, 8, 9) == {
+        "resting": 6, "support": 36, "corners": 0, "com": True, "geometric": True, "rule": False,
+    }  # fmt: skip
+    assert mask_values(observed(heightmap), 8, 9) == (True, False, True)
+
+
+# -- each branch of the 60 / 80 / 95 % rule --------------------------------------------------------
+
+
+def notched_platform(notches) -> np.ndarray:
+    """A 10 x 8 platform 4 in tall on x 0..9, y 0..7 with the given (x slice, y slice) cut to 0."""
+    heightmap = empty()
+    heightmap[0:10, 0:8] = 4
+    for cut in notches:
+        heightmap[cut] = 0
+    return heightmap
+
+
+@pytest.mark.parametrize(
+    "notches, support, corners, rule",
+    [
+        ([np.s_[8:10, 6:8]], 76, 3, True),  # 95 %, 3 corners: > 80 % with >= 3
+        ([np.s_[6:10, 4:8]], 64, 3, False),  # 80 % exactly, 3 corners: neither branch
+        ([np.s_[6:10, 6:8]], 72, 3, True),  # 90 %, 3 corners
+        ([np.s_[9:10, 7:8], np.s_[0:1, 0:1]], 78, 2, True),  # 97.5 %, 2 corners: > 95 %
+        ([np.s_[8:10, 7:8], np.s_[0:2, 0:1]], 76, 2, False),  # 95 % exactly, 2 corners
+        ([np.s_[0:1, 3:5]], 78, 4, True),  # an interior edge notch: > 60 % with 4 corners
+    ],
+)
+def test_support_rule_branches(notches, support, corners, rule):
+    heightmap = notched_platform(notches)
+    got = facts(heightmap, 0, 0)
+    assert (got["resting"], got["support"], got["corners"], got["rule"]) == (4, support, corners, rule)
+    assert mask_values(observed(heightmap), 0, 0)[1] is rule
+
+
+# -- the CoM rule uses the convex hull of the supported cells, not their bounding box ---------------
+
+SQUARE_CONFIG = EnvConfig(
+    pallet_length=12, pallet_width=12, height_limit=12, box_sizes=((10, 10, 2),), box_counts=(1,)
+)
+
+
+@pytest.mark.parametrize("diagonal, support, corners, com", [(8, 45, 1, False), (9, 55, 3, True)])
+def test_com_rule_uses_the_hull_of_a_staircase(diagonal, support, corners, com):
+    # Supported cells (1 + i, 1 + j) with i + j <= diagonal under a 10x10 box at (1, 1): the hull's
+    # diagonal edge is i + j = diagonal + 2 (in box coordinates), the centre (5, 5) has i + j = 10.
+    # Both staircases span the whole footprint, so a bounding-box test would accept both.
+    heightmap = np.zeros((12, 12), np.int32)
+    for i in range(10):
+        for j in range(10):
+            if i + j <= diagonal:
+                heightmap[1 + i, 1 + j] = 3
+    got = facts(heightmap, 1, 1, dims=(10, 10, 2), config=SQUARE_CONFIG)
+    assert got == {
+        "resting": 3, "support": support, "corners": corners, "com": com, "geometric": True, "rule": False,
+    }  # fmt: skip
+
+
+# -- geometric mask ------------------------------------------------------------------------------
+
+
+def test_geometric_mask_rejects_cells_off_the_pallet():
+    observation = observed(empty())
+    # Orientation 0 is 10 x 8: x + 10 <= 25 and y + 8 <= 25.
+    assert mask_values(observation, 15, 17) == (True, True, True)
+    assert mask_values(observation, 16, 0) == (False, False, False)
+    assert mask_values(observation, 0, 18) == (False, False, False)
+    assert mask_values(observation, 24, 24) == (False, False, False)
+    # Orientation 2 is 8 x 10: the limits swap.
+    assert mask_values(observation, 17, 15, orientation=2) == (True, True, True)
+    assert mask_values(observation, 18, 0, orientation=2) == (False, False, False)
+    assert mask_values(observation, 0, 16, orientation=2) == (False, False, False)
+
+
+def test_geometric_mask_rejects_tops_over_the_height_limit():
+    heightmap = empty()
+    heightmap[0:10, 0:8] = 19  # 19 + 6 = 25: at the limit, allowed
+    heightmap[12:22, 0:8] = 20  # 20 + 6 = 26: over
+    heightmap[12, 10] = 20  # one tall cell lifts every footprint that covers it
+    assert facts(heightmap, 0, 0)["geometric"] is True
+    assert facts(heightmap, 12, 0)["geometric"] is False
+    assert facts(heightmap, 3, 10)["geometric"] is False  # footprint x 3..12 covers (12, 10)
+    assert facts(heightmap, 2, 10)["geometric"] is True  # x 2..11 does not: rests on the floor
+    observation = observed(heightmap)
+    assert mask_values(observation, 0, 0) == (True, True, True)
+    assert mask_values(observation, 12, 0) == (False, False, False)
+    assert mask_values(observation, 3, 10) == (False, False, False)
+    # Standing on end (orientation 1: 10 x 6 x 8) on the 19s would reach 27: rejected.
+    assert bool(observation.geometric_mask[0, 1, 0, 0]) is False
+
+
+def test_masks_match_brute_force_on_a_random_stack():
+    # A rough but physical heightmap: random boxes dropped in order on x < 16, the floor beyond.
+    rng = np.random.default_rng(1)
+    heightmap = np.zeros((25, 25), np.int64)
+    for _ in range(25):
+        box_l, box_w, box_h = rng.integers(2, 9, 3)
+        x, y = rng.integers(0, 16 - box_l + 1), rng.integers(0, 25 - box_w + 1)
+        heightmap[x : x + box_l, y : y + box_w] = heightmap[x : x + box_l, y : y + box_w].max() + box_h
+    heightmap = np.minimum(heightmap, 25)
+    observation = observed(heightmap)
+    geometric, support, _ = reference_masks(heightmap, np.array([BOX]), np.array([True]), PAPER_CONFIG)
+    np.testing.assert_array_equal(np.asarray(observation.geometric_mask), geometric)
+    np.testing.assert_array_equal(np.asarray(observation.support_mask), support)
+    assert support.any() and (geometric & ~support).any()  # the scene exercises both outcomes
+    # The CoM mask is a subset of the geometric mask, and contains every fully supported cell.
+    com = np.asarray(observation.com_mask)[0, 0]
+    assert not (com & ~geometric[0, 0]).any()
+    windows = sliding_window_view(heightmap, BOX[:2])  # (16, 18, 10, 8)
+    flat = windows.max(axis=(2, 3)) == windows.min(axis=(2, 3))
+    fully_supported = np.zeros((25, 25), bool)
+    fully_supported[:16, :18] = flat & geometric[0, 0, :16, :18]
+    assert fully_supported.any()
+    assert not (fully_supported & ~com).any()
