@@ -34,6 +34,7 @@ class PlacementFeatures(NamedTuple):
     corner_count: jax.Array  # int32, 0..4 bottom corners supported
     footprint_sum: jax.Array  # int32, sum of heights under the footprint (inch * cells)
     com_inside: jax.Array  # bool, box centre strictly inside the support hull by the margin
+    com_slack: jax.Array  # float32, inches: distance of the centre inside the hull (< 0 outside, 0 on its edge)
     geometric: jax.Array  # bool, inside the pallet and under the height limit
 
 
@@ -93,11 +94,12 @@ def placement_features(heightmap: jax.Array, dims: jax.Array, config: EnvConfig)
             corner_count += (corner == resting).astype(jnp.int32)
 
     # Centre (l/2, w/2) inside the hull of the supported unit cells, tested against each edge normal
-    # u: max over supported cells of u . (cell centre) + (|a| + |b|) / 2 must exceed u . centre
-    # by margin * |u|.
+    # u: the slack max over supported cells of u . (cell centre) + (|a| + |b|) / 2 - u . centre,
+    # over |u|, is the centre's distance inside the polygon's edge with normal u; the least over u
+    # must exceed the margin.
     centre_x = length.astype(jnp.float32) / 2.0
     centre_y = width.astype(jnp.float32) / 2.0
-    com_inside = jnp.ones((size_x, size_y), bool)
+    com_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
     for a, b in HULL_DIRECTIONS:
         reach = jnp.full((size_x, size_y), -jnp.inf, jnp.float32)
         for i in range(k):
@@ -106,11 +108,12 @@ def placement_features(heightmap: jax.Array, dims: jax.Array, config: EnvConfig)
             value = a * (i + 0.5) + best_column
             reach = jnp.where(has_support, jnp.maximum(reach, value), reach)
         slack = reach + 0.5 * (abs(a) + abs(b)) - (a * centre_x + b * centre_y)
-        com_inside &= slack > config.com_margin * float(np.hypot(a, b)) + 1e-6
+        com_slack = jnp.minimum(com_slack, slack / float(np.hypot(a, b)))
+    com_inside = com_slack > config.com_margin + 1e-6
 
     geometric = geometric_feasible(resting, dims, config)
     summed = footprint_sum(heightmap, dims, config)
-    return PlacementFeatures(resting, support_count, corner_count, summed, com_inside, geometric)
+    return PlacementFeatures(resting, support_count, corner_count, summed, com_inside, com_slack, geometric)
 
 
 def _pad(heightmap: jax.Array, config: EnvConfig) -> jax.Array:

@@ -466,14 +466,28 @@ class Labeller:
         """
         dims = jnp.asarray(dims, jnp.int32)
         masses = jnp.asarray(masses, jnp.float32)
-        plan = self._plan(states, dims)
+        plan = self.plan(states, dims)
         to_simulate = np.asarray(plan.simulate)
         pair, x, y = np.nonzero(to_simulate)
-        cell = x * self.env_config.pallet_width + y
+        stable = self.rollout_cells(key, states, dims, masses, pair, x * self.env_config.pallet_width + y)
+        probability = np.asarray(plan.decided).copy()
+        probability[pair, x, y] = stable.mean(axis=1)
+        probability = jnp.asarray(probability)
+        return Labels(
+            probability, probability >= self.config.hard_threshold, jnp.asarray(to_simulate), self.config.num_draws
+        )
+
+    def plan(self, states: EnvState, dims: jax.Array) -> CellPlan:
+        """Which cells of each pair need simulating: CellPlan of (P, L, W) arrays."""
+        return self._plan(states, jnp.asarray(dims, jnp.int32))
+
+    def rollout_cells(
+        self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array, pair: np.ndarray, cell: np.ndarray
+    ) -> np.ndarray:
+        """Simulate the given (pair index, flat cell) list: (M,) each -> (M, K) bool stable, in chunks."""
         num_cells = len(pair)
-        draws = self.config.num_draws
-        chunk = max(1, self.config.max_rollouts_per_call // draws)
-        results = []
+        chunk = max(1, self.config.max_rollouts_per_call // self.config.num_draws)
+        results = [np.zeros((0, self.config.num_draws), bool)]
         for begin in range(0, num_cells, chunk):
             size = min(chunk, num_cells - begin)
             padded = _bucket(size, chunk)  # few distinct shapes: few compilations
@@ -483,11 +497,7 @@ class Labeller:
             cell_chunk[:size] = cell[begin : begin + size]
             stable = self._rollouts(key, states, dims, masses, jnp.asarray(pair_chunk), jnp.asarray(cell_chunk))
             results.append(np.asarray(stable)[:size])
-        probability = np.asarray(plan.decided).copy()
-        if num_cells:
-            probability[pair, x, y] = np.concatenate(results).mean(axis=1)
-        probability = jnp.asarray(probability)
-        return Labels(probability, probability >= self.config.hard_threshold, jnp.asarray(to_simulate), draws)
+        return np.concatenate(results)
 
 
 def _bucket(size: int, chunk: int) -> int:
@@ -591,7 +601,7 @@ def reference_stability(
     positions = np.asarray(state.placed_position, np.float64)[:count]
     quaternions = np.asarray(state.placed_quaternion, np.float64)[:count]
     masses = np.asarray(state.placed_masses, np.float64)[:count]
-    resting = np.asarray(geometry.resting_height(jnp.asarray(state.heightmap), jnp.asarray(dims), env_config))
+    heightmap = np.asarray(state.heightmap)
     xml = full_scene_xml(
         np.concatenate([half, dims[None] / 2.0]),
         np.concatenate([positions, np.zeros((1, 3))]),
@@ -607,7 +617,8 @@ def reference_stability(
     stable = np.zeros(dx.shape, bool)
     for m, (x, y) in enumerate(cells):
         for k in range(dx.shape[1]):
-            centre = np.array([x, y, resting[x, y]], np.float64) + dims / 2.0
+            resting = heightmap[x : x + dims[0], y : y + dims[1]].max()  # NumPy, no JAX in workers
+            centre = np.array([x, y, resting], np.float64) + dims / 2.0
             centre += np.array([dx[m, k], dy[m, k], config.drop_height])
             qpos = qpos0.copy()
             qpos[7 * count : 7 * count + 3] = centre * INCH

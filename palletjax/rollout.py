@@ -44,3 +44,51 @@ def make_run_episodes(env: Palletization, planner: Planner):
         return EpisodeResult(states, utilisation, states.num_placed, returns)
 
     return jax.jit(run)
+
+
+def make_visited_states(env: Palletization, planner: Planner, num_steps: int | None = None):
+    """-> visit(keys (E, 2)) -> EnvState (E, T, ...): the state before each of T steps of each episode.
+
+    States after an episode ended repeat its last state (`done` set); filter on `done` / `num_placed`.
+    """
+    num_steps = env.config.num_boxes if num_steps is None else num_steps
+
+    def visit_one(key: jax.Array) -> EnvState:
+        reset_key, act_key = jax.random.split(key)
+        state, timestep = env.reset(reset_key)
+
+        def body(carry, step_key):
+            state, timestep = carry
+            action = planner(step_key, timestep.observation)
+            next_state, next_timestep = env.step(state, action)
+            return (next_state, next_timestep), state
+
+        _, states = jax.lax.scan(body, (state, timestep), jax.random.split(act_key, num_steps))
+        return states
+
+    return jax.jit(jax.vmap(visit_one))
+
+
+def states_at_fill_levels(env: Palletization, planner: Planner, key: jax.Array, num_episodes: int,
+                          fill_levels: tuple[int, ...]) -> tuple[EnvState, "np.ndarray"]:
+    """Host helper: for each episode and each fill level n, the live state with n boxes placed.
+
+    Returns (states (M, ...), fill (M,) int numpy). Episodes that ended before
+    reaching a level contribute nothing at it.
+    """
+    import numpy as np
+
+    states = make_visited_states(env, planner, max(fill_levels) + 1)(jax.random.split(key, num_episodes))
+    placed = np.asarray(states.num_placed)  # (E, T)
+    done = np.asarray(states.done)
+    picks, fills = [], []
+    for episode in range(num_episodes):
+        for level in fill_levels:
+            steps = np.nonzero((placed[episode] == level) & ~done[episode])[0]
+            if len(steps):
+                picks.append((episode, steps[0]))
+                fills.append(level)
+    episode_index = np.array([p[0] for p in picks], np.int64)
+    step_index = np.array([p[1] for p in picks], np.int64)
+    chosen = jax.tree.map(lambda leaf: leaf[episode_index, step_index], states)
+    return chosen, np.asarray(fills)

@@ -1,0 +1,170 @@
+"""Labelled placements per second: the batched MJX labeller against a pool of C MuJoCo processes.
+
+States come from DBL rollouts (N=5, support judge) at 10, 30 and 50 boxes placed; each state is paired
+with its first buffered box in a random orientation. A labelled placement is one cell at K = 1 (a cell
+at K = 8 counts once, and its 8 rollouts are reported too). Two rates are given: all L x W cells
+(those decided without simulating included) and simulated cells only. The C reference labels a sample
+of the same cells with every box free (what the closest public work runs), one process per core,
+timed with warm workers. Compile time is measured apart (first call) from run time (second call).
+
+    python benchmarks/labeling_throughput.py --out benchmarks/results/labeling.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import multiprocessing
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from palletjax import physics
+from palletjax.env import Palletization
+from palletjax.geometry import oriented_dims
+from palletjax.heuristics import make_planner
+from palletjax.io import atomic_write_json
+from palletjax.rollout import states_at_fill_levels
+from palletjax.types import EnvConfig, box_size_table
+
+
+def pairs_for_level(env, states, fills, level, num_pairs, key):
+    """(P, ...) states at `level` boxes placed and (P, 3) oriented dims, (P,) masses."""
+    index = np.nonzero(fills == level)[0]
+    if len(index) == 0:
+        return None
+    index = np.resize(index, num_pairs)  # repeat states if fewer than asked (reported)
+    chosen = jax.tree.map(lambda leaf: jnp.asarray(leaf[index]), states)
+    queue_index = np.asarray(chosen.buffer_index)[:, 0]
+    sizes = np.asarray(chosen.queue_sizes)[np.arange(num_pairs), queue_index]
+    orientation = jax.random.randint(key, (num_pairs,), 0, 6)
+    dims = oriented_dims(box_size_table(env.config)[sizes], orientation)
+    masses = np.asarray(chosen.queue_masses)[np.arange(num_pairs), queue_index]
+    return chosen, dims, jnp.asarray(masses), len(set(index.tolist()))
+
+
+def _reference_task(task):
+    state, dims, mass, cells, noise, env_config, config = task
+    return physics.reference_stability(state, dims, mass, cells, noise, env_config, config)
+
+
+def _warm(_):
+    return os.getpid()
+
+
+def reference_rate(chosen, dims, masses, plan, env_config, config, params, workers, cells_per_pair, key):
+    """C MuJoCo cells/s with `workers` warm processes on a sample of simulated cells (K = 1)."""
+    tasks = []
+    simulate = np.asarray(plan.simulate)
+    rng = np.random.default_rng(0)
+    host_states = jax.tree.map(np.asarray, chosen.replace(key=jax.random.key_data(chosen.key)))
+    for p in range(simulate.shape[0]):
+        xs, ys = np.nonzero(simulate[p])
+        if len(xs) == 0:
+            continue
+        pick = rng.choice(len(xs), size=min(cells_per_pair, len(xs)), replace=False)
+        cells = np.stack([xs[pick], ys[pick]], axis=-1)
+        flat = cells[:, 0] * env_config.pallet_width + cells[:, 1]
+        noise = jax.vmap(lambda c: physics.cell_noise(key, p, c, 1, params))(jnp.asarray(flat))
+        state = jax.tree.map(lambda leaf: leaf[p], host_states)
+        tasks.append((state, np.asarray(dims[p]), float(masses[p]), cells, tuple(np.asarray(v) for v in noise),
+                      env_config, config))
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(workers) as pool:
+        pool.map(_warm, range(workers * 2))
+        start = time.perf_counter()
+        results = pool.map(_reference_task, tasks, chunksize=1)
+        seconds = time.perf_counter() - start
+    count = sum(len(r) for r in results)
+    return {"cells": count, "seconds": seconds, "cells_per_s": count / seconds, "workers": workers}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--fill-levels", type=int, nargs="+", default=[10, 30, 50])
+    parser.add_argument("--pairs", type=int, default=64, help="(state, box) pairs per fill level")
+    parser.add_argument("--episodes", type=int, default=64, help="DBL episodes to draw states from")
+    parser.add_argument("--chunks", type=int, nargs="+", default=[8192, 65536],
+                        help="rollouts per MJX call (the batch size)")
+    parser.add_argument("--draws", type=int, nargs="+", default=[1, 8], help="K values (K>1 at the largest chunk)")
+    parser.add_argument("--workers", type=int, default=os.cpu_count())
+    parser.add_argument("--reference-cells", type=int, default=6, help="C reference cells per pair")
+    parser.add_argument("--max-free", type=int, default=physics.PhysicsConfig.max_free)
+    parser.add_argument("--max-static", type=int, default=physics.PhysicsConfig.max_static)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+
+    device = jax.devices()[0]
+    env_config = EnvConfig(buffer_size=5)
+    env = Palletization(env_config)
+    planner = make_planner("dbl", env_config)
+    key = jax.random.key(0)
+    states, fills = states_at_fill_levels(env, planner, key, args.episodes, tuple(args.fill_levels))
+    params = physics.PhysicsParams()
+    base = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static)
+    rows = []
+    report = {"device": device.device_kind, "platform": device.platform, "jax": jax.__version__,
+              "physics_config": dataclasses.asdict(base), "env_config": dataclasses.asdict(env_config),
+              "rows": rows, "reference": {}}
+    labellers = {}
+    for level in args.fill_levels:
+        found = pairs_for_level(env, states, fills, level, args.pairs, jax.random.fold_in(key, level))
+        if found is None:
+            print(f"fill {level}: no DBL state reached it in {args.episodes} episodes", flush=True)
+            report["rows"].append({"fill": level, "skipped": "no state with this many boxes"})
+            continue
+        chosen, dims, masses, distinct = found
+        for chunk in args.chunks:
+            for draws in args.draws:
+                if draws > 1 and chunk != max(args.chunks):
+                    continue
+                config = dataclasses.replace(base, num_draws=draws, max_rollouts_per_call=chunk)
+                labeller = labellers.setdefault(config, physics.Labeller(env_config, config, params))
+                start = time.perf_counter()
+                labels = labeller.label(jax.random.key(1), chosen, dims, masses)
+                jax.block_until_ready(labels.probability)
+                first = time.perf_counter() - start
+                start = time.perf_counter()
+                labels = labeller.label(jax.random.key(2), chosen, dims, masses)
+                jax.block_until_ready(labels.probability)
+                seconds = time.perf_counter() - start
+                simulated = int(np.asarray(labels.simulated).sum())
+                cells = args.pairs * env_config.pallet_length * env_config.pallet_width
+                row = {"fill": level, "chunk": chunk, "draws": draws, "pairs": args.pairs,
+                       "distinct_states": distinct, "cells": cells, "simulated_cells": simulated,
+                       "rollouts": simulated * draws, "first_call_s": first, "seconds": seconds,
+                       "cells_per_s": cells / seconds, "simulated_cells_per_s": simulated / seconds,
+                       "rollouts_per_s": simulated * draws / seconds,
+                       "stable_fraction_simulated": float(np.asarray(labels.probability)[np.asarray(labels.simulated)].mean())
+                       if simulated else None}
+                rows.append(row)
+                print(f"fill {level:2d} chunk {chunk:6d} K={draws}: {row['cells_per_s']:10.0f} cells/s "
+                      f"{row['simulated_cells_per_s']:9.0f} simulated/s {row['rollouts_per_s']:9.0f} rollouts/s "
+                      f"(first call {first:.1f} s, {simulated} simulated of {cells})", flush=True)
+        if args.workers > 0 and args.reference_cells > 0:
+            plan = labellers[next(iter(labellers))].plan(chosen, dims)
+            ref = reference_rate(chosen, dims, masses, plan, env_config, base, params, args.workers,
+                                 args.reference_cells, jax.random.key(3))
+            report["reference"][str(level)] = ref
+            best = max(r["simulated_cells_per_s"] for r in rows if r.get("fill") == level and r["draws"] == 1)
+            ref["mjx_best_simulated_cells_per_s"] = best
+            ref["speedup"] = best / ref["cells_per_s"]
+            print(f"fill {level:2d} C MuJoCo pool ({args.workers} processes, all boxes free): "
+                  f"{ref['cells_per_s']:.0f} cells/s; MJX simulated cells / C = {ref['speedup']:.1f}x", flush=True)
+    try:
+        stats = device.memory_stats() or {}
+        report["peak_bytes_in_use"] = stats.get("peak_bytes_in_use")
+    except Exception as error:  # memory_stats is not implemented on every backend
+        report["peak_bytes_in_use"] = f"unavailable: {error}"
+    print(f"device {device.device_kind}; peak memory {report['peak_bytes_in_use']}")
+    if args.out:
+        atomic_write_json(args.out, report)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
