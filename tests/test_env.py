@@ -42,6 +42,7 @@ SMALL_ENV = Palletization(SMALL_CONFIG)
 SMALL_AUTO = AutoReset(SMALL_ENV)
 _small_reset = jax.jit(SMALL_ENV.reset)
 _small_step = jax.jit(SMALL_ENV.step)
+_SMALL_RUN_RANDOM = make_run_episodes(SMALL_ENV, make_planner("random", SMALL_CONFIG, mask="geometric"))
 
 
 def tiny_state(sizes=(0, 1, 0, 1), env=TINY_ENV):
@@ -220,14 +221,15 @@ def test_unstable_action_ends_the_episode_under_the_support_judge():
 def test_placing_every_box_ends_the_episode():
     config = EnvConfig(pallet_length=4, pallet_width=4, height_limit=4, box_sizes=((2, 2, 2),), box_counts=(2,))
     env = Palletization(config)
-    state, timestep = env.reset(jax.random.PRNGKey(0))
-    state, timestep = env.step(state, action(config, 0, 0, 0, 0))
+    step = jax.jit(env.step)
+    state, timestep = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    state, timestep = step(state, action(config, 0, 0, 0, 0))
     assert bool(timestep.placed_ok) and not bool(timestep.done)
     # `transition` alone (no masks) already marks the episode over once the count is reached.
-    after, reward, placed_ok = env.transition(state, action(config, 0, 0, 2, 2))
+    after, reward, placed_ok = jax.jit(env.transition)(state, action(config, 0, 0, 2, 2))
     assert bool(placed_ok) and bool(after.done) and int(after.num_placed) == 2
     assert float(reward) == pytest.approx(8 / 64)
-    state, timestep = env.step(state, action(config, 0, 0, 2, 2))
+    state, timestep = step(state, action(config, 0, 0, 2, 2))
     assert bool(timestep.done) and int(timestep.num_placed) == 2
     assert float(timestep.utilisation) == pytest.approx(16 / 64)
     assert not bool(timestep.observation.buffer_valid[0])
@@ -238,9 +240,9 @@ def test_no_placement_left_ends_the_episode():
     # Two 4x4x4 cubes on a 4x4x4 pallet: the first fills it, the second fits nowhere.
     config = EnvConfig(pallet_length=4, pallet_width=4, height_limit=4, box_sizes=((4, 4, 4),), box_counts=(2,))
     env = Palletization(config)
-    state, timestep = env.reset(jax.random.PRNGKey(0))
+    state, timestep = jax.jit(env.reset)(jax.random.PRNGKey(0))
     assert not bool(timestep.done)
-    state, timestep = env.step(state, action(config, 0, 0, 0, 0))
+    state, timestep = jax.jit(env.step)(state, action(config, 0, 0, 0, 0))
     assert bool(timestep.placed_ok) and float(timestep.reward) == 1.0
     assert bool(timestep.done) and int(timestep.num_placed) == 1
     assert bool(timestep.observation.buffer_valid[0])  # the second box is there, with nowhere to go
@@ -257,7 +259,7 @@ def test_termination_mask_decides_when_no_placement_is_left(termination_mask, do
     )
     env = Palletization(config, termination_mask=termination_mask)
     state = with_boxes(env.initial_state(jax.random.PRNGKey(0)), [0, 1])
-    state, timestep = env.step(state, action(config, 0, 0, 0, 0))
+    state, timestep = jax.jit(env.step)(state, action(config, 0, 0, 0, 0))
     assert bool(timestep.placed_ok)
     np.testing.assert_array_equal(state.heightmap, [[1], [1], [0]])
     observation = timestep.observation
@@ -269,7 +271,7 @@ def test_termination_mask_decides_when_no_placement_is_left(termination_mask, do
 def test_termination_mask_accepts_a_callable():
     env = Palletization(TINY_CONFIG, termination_mask=lambda observation: jnp.zeros_like(observation.com_mask))
     state = tiny_state(env=env)
-    _, timestep = env.step(state, action(TINY_CONFIG, 0, 0, 0, 0))
+    _, timestep = jax.jit(env.step)(state, action(TINY_CONFIG, 0, 0, 0, 0))
     assert bool(timestep.placed_ok) and bool(timestep.done)
 
 
@@ -401,18 +403,17 @@ def test_jitted_entry_points_trace_once():
             auto_state, _ = auto_step(state, jnp.int32(7 * i + j))
             auto_state, _ = auto_step(auto_state, chosen)
 
-    run = make_run_episodes(env, make_planner("random", SMALL_CONFIG))
     for i in range(3):
-        run(jax.random.split(jax.random.PRNGKey(i), 4))
-    assert run._cache_size() == 1
+        _SMALL_RUN_RANDOM(jax.random.split(jax.random.PRNGKey(i), 4))
+    assert _SMALL_RUN_RANDOM._cache_size() == 1
 
 
 def test_same_key_same_result():
     first = _small_reset(jax.random.PRNGKey(7))
     assert_trees_equal(first, _small_reset(jax.random.PRNGKey(7)))
-    assert_trees_equal(SMALL_ENV.reset(jax.random.key(7)), SMALL_ENV.reset(jax.random.key(7)))
+    assert_trees_equal(_small_reset(jax.random.key(7)), _small_reset(jax.random.key(7)))
 
-    run = make_run_episodes(SMALL_ENV, make_planner("random", SMALL_CONFIG, mask="geometric"))
+    run = _SMALL_RUN_RANDOM
     keys = jax.random.split(jax.random.PRNGKey(11), 4)
     result = run(keys)
     assert_trees_equal(result, run(keys))
@@ -437,7 +438,7 @@ def test_different_keys_give_different_box_orders():
 def test_params_are_traced_and_set_the_mass_range():
     env = Palletization(SMALL_CONFIG)
     params = EnvParams(box_mass_min=jnp.array([1.0, 20.0]), box_mass_max=jnp.array([2.0, 30.0]))
-    states = jax.vmap(env.initial_state)(jax.random.split(jax.random.PRNGKey(0), 2), params)
+    states = jax.jit(jax.vmap(env.initial_state))(jax.random.split(jax.random.PRNGKey(0), 2), params)
     masses = np.asarray(states.queue_masses)
     assert 1.0 <= masses[0].min() and masses[0].max() <= 2.0
     assert 20.0 <= masses[1].min() and masses[1].max() <= 30.0
@@ -504,7 +505,7 @@ def test_vmap_over_1024_environments_with_auto_reset():
 
 def test_auto_reset_with_typed_keys():
     auto_step = jax.jit(SMALL_AUTO.step)
-    state, _ = SMALL_AUTO.reset(jax.random.key(0))
+    state, _ = _small_reset(jax.random.key(0))
     state, timestep = auto_step(state, action(SMALL_CONFIG, 0, 0, SMALL_CONFIG.pallet_length - 1, 0))  # off the pallet
     assert bool(timestep.done) and not bool(timestep.placed_ok)
     assert int(state.num_placed) == 0 and not bool(state.done)
@@ -647,7 +648,7 @@ def test_env_config_errors_name_the_field(overrides, field):
 def test_env_config_accepts_a_box_that_fits_only_when_turned():
     config = EnvConfig(pallet_length=20, pallet_width=30, height_limit=10, box_sizes=((25, 5, 5),), box_counts=(1,))
     env = Palletization(config)
-    _, timestep = env.reset(jax.random.PRNGKey(0))
+    _, timestep = jax.jit(env.reset)(jax.random.PRNGKey(0))
     mask = np.asarray(timestep.observation.geometric_mask[0])
     # Only orientations with the 25 along y (2: 5x25x5, 4: 5x25x5) fit.
     assert [bool(mask[o].any()) for o in range(6)] == [False, False, True, False, True, False]
@@ -663,7 +664,7 @@ def test_env_params_mass_range(params):
 
 
 def test_palletization_rejects_unknown_stability_and_termination_mask():
-    with pytest.raises(ValueError, match=r"stability must be one of \['com', 'support'\].*got 'bogus'"):
+    with pytest.raises(ValueError, match=r"stability must be one of \['com', 'support'.*got 'bogus'"):
         Palletization(TINY_CONFIG, stability="bogus")
     with pytest.raises(ValueError, match=r"termination_mask must be one of .*got 'bogus'"):
         Palletization(TINY_CONFIG, termination_mask="bogus")

@@ -38,6 +38,7 @@ def facts(heightmap, x, y, dims=BOX, config=PAPER_CONFIG) -> dict:
         "support": int(features.support_count[x, y]),
         "corners": int(features.corner_count[x, y]),
         "com": bool(features.com_inside[x, y]),
+        "com_slack": float(features.com_slack[x, y]),
         "geometric": bool(features.geometric[x, y]),
         "rule": bool(rule[x, y]),
     }

@@ -1,0 +1,226 @@
+"""How faithful are the MJX labels? Agreement with C MuJoCo simulating every box free.
+
+States: rollouts of the random-feasible, DBL and HM planners (support judge) at several fill levels,
+each paired with its first buffered box in a random orientation. Cells: a sample of the cells MJX
+simulates, plus a few floor cells (which the labeller decides without simulating, `skip_floor`).
+Every cell gets K noise draws; the C reference replays exactly the draws MJX used, and a second C run
+uses fresh draws (the noise floor). Reported:
+  (a) MJX vs C on the same draws, per draw, on and off the knife edge (box centre on the support-hull
+      boundary, where the noise decides);
+  (b) stability probabilities over K draws: mean |P_mjx - P_ref|, and hard-label agreement on the
+      cells where the reference is confident (P <= 0.1 or >= 0.9);
+  (c) C vs C with different draws: the same figures, the floor any labeller can reach;
+  (d) the paper's support rule and the centre-of-mass rule against the reference, single-draw and
+      denoised (P >= 0.5 over K draws): IoU of the stable class, precision, recall, false-stable rate.
+
+    python experiments/physics_agreement.py --out experiments/results/physics_agreement.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import multiprocessing
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from palletjax import geometry, physics
+from palletjax.env import Palletization
+from palletjax.geometry import oriented_dims
+from palletjax.heuristics import make_planner
+from palletjax.io import atomic_write_json
+from palletjax.rollout import states_at_fill_levels
+from palletjax.types import EnvConfig, box_size_table
+
+
+def _reference_task(task):
+    return physics.reference_stability(*task)
+
+
+def classification(predicted: np.ndarray, truth: np.ndarray) -> dict:
+    """Stable-class IoU, precision, recall and false-stable rate (predicted stable, truly unstable)."""
+    predicted, truth = predicted.astype(bool), truth.astype(bool)
+    tp = int(np.sum(predicted & truth))
+    fp = int(np.sum(predicted & ~truth))
+    fn = int(np.sum(~predicted & truth))
+    return {
+        "iou": tp / max(1, tp + fp + fn),
+        "precision": tp / max(1, tp + fp),
+        "recall": tp / max(1, tp + fn),
+        "false_stable_rate": fp / max(1, int(np.sum(~truth))),
+        "cells": int(predicted.size),
+    }
+
+
+def probability_agreement(p_a: np.ndarray, p_b: np.ndarray) -> dict:
+    """Mean |dP|, and hard agreement on cells where b is confident (P <= 0.1 or >= 0.9)."""
+    confident = (p_b <= 0.1) | (p_b >= 0.9)
+    return {
+        "mean_abs_dp": float(np.mean(np.abs(p_a - p_b))),
+        "confident_cells": int(confident.sum()),
+        "confident_agreement": float(np.mean((p_a[confident] >= 0.5) == (p_b[confident] >= 0.5))) if confident.any() else None,
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=32, help="episodes per planner")
+    parser.add_argument("--fill-levels", type=int, nargs="+", default=[5, 15, 30])
+    parser.add_argument("--buffer", type=int, default=3)
+    parser.add_argument("--cells", type=int, default=12, help="simulated cells sampled per pair")
+    parser.add_argument("--floor-cells", type=int, default=2, help="floor cells sampled per pair")
+    parser.add_argument("--draws", type=int, default=16, help="K noise draws per cell")
+    parser.add_argument("--workers", type=int, default=os.cpu_count())
+    parser.add_argument("--max-free", type=int, default=physics.PhysicsConfig.max_free)
+    parser.add_argument("--max-static", type=int, default=physics.PhysicsConfig.max_static)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+
+    device = jax.devices()[0]
+    env_config = EnvConfig(buffer_size=args.buffer)
+    env = Palletization(env_config)
+    config = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, num_draws=args.draws,
+                                   skip_floor=True)
+    params = physics.PhysicsParams()
+    key = jax.random.key(args.seed)
+
+    # States from each planner at each fill level.
+    collected, sources = [], []
+    for index, name in enumerate(("random", "dbl", "hm")):
+        planner = make_planner(name, env_config)
+        states, fills = states_at_fill_levels(env, planner, jax.random.fold_in(key, index), args.episodes,
+                                              tuple(args.fill_levels))
+        collected.append(states)
+        sources += [(name, int(f)) for f in fills]
+    states = jax.tree.map(lambda *leaves: jnp.concatenate(leaves), *collected)
+    num_pairs = len(sources)
+    queue_index = np.asarray(states.buffer_index)[:, 0]
+    sizes = np.asarray(states.queue_sizes)[np.arange(num_pairs), queue_index]
+    orientation = jax.random.randint(jax.random.fold_in(key, 99), (num_pairs,), 0, 6)
+    dims = oriented_dims(box_size_table(env_config)[sizes], orientation)
+    masses = jnp.asarray(np.asarray(states.queue_masses)[np.arange(num_pairs), queue_index])
+    labeller = physics.Labeller(env_config, config, params)
+    plan = labeller.plan(states, dims)
+    features = jax.jit(jax.vmap(lambda h, d: geometry.placement_features(h, d, env_config)))(states.heightmap, dims)
+    support = np.asarray(jax.vmap(geometry.support_rule)(features, dims))
+    com = np.asarray(features.com_inside & features.geometric)
+    slack = np.asarray(features.com_slack)
+
+    # Sample cells.
+    rng = np.random.default_rng(args.seed)
+    simulate = np.asarray(plan.simulate)
+    floor = np.asarray((plan.resting_height == 0) & (plan.decided > 0))
+    pair_list, cell_list, floor_flag = [], [], []
+    for p in range(num_pairs):
+        for mask, count, is_floor in ((simulate[p], args.cells, False), (floor[p], args.floor_cells, True)):
+            xs, ys = np.nonzero(mask)
+            pick = rng.choice(len(xs), size=min(count, len(xs)), replace=False) if len(xs) else []
+            for i in pick:
+                pair_list.append(p)
+                cell_list.append(xs[i] * env_config.pallet_width + ys[i])
+                floor_flag.append(is_floor)
+    pair = np.asarray(pair_list, np.int32)
+    cell = np.asarray(cell_list, np.int32)
+    is_floor = np.asarray(floor_flag)
+    x, y = cell // env_config.pallet_width, cell % env_config.pallet_width
+    print(f"{num_pairs} (state, box) pairs, {len(pair)} cells ({is_floor.sum()} floor), K={args.draws}", flush=True)
+
+    # MJX on the simulated cells (floor cells too, to check the shortcut against MJX as well).
+    run_key, fresh_key = jax.random.split(jax.random.fold_in(key, 7))
+    start = time.perf_counter()
+    mjx_stable = labeller.rollout_cells(run_key, states, dims, masses, pair, cell)  # (M, K)
+    mjx_seconds = time.perf_counter() - start
+
+    # C reference, same draws and fresh draws, one task per pair.
+    host_states = jax.tree.map(np.asarray, states.replace(key=jax.random.key_data(states.key)))
+    draws_same = jax.vmap(lambda p, c: physics.cell_noise(run_key, p, c, args.draws, params))(pair, cell)
+    draws_fresh = jax.vmap(lambda p, c: physics.cell_noise(fresh_key, p, c, args.draws, params))(pair, cell)
+    tasks = []
+    for noise in (draws_same, draws_fresh):
+        noise = [np.asarray(v) for v in noise]
+        for p in np.unique(pair):
+            rows = np.nonzero(pair == p)[0]
+            state = jax.tree.map(lambda leaf: leaf[p], host_states)
+            tasks.append((state, np.asarray(dims[p]), float(masses[p]), np.stack([x[rows], y[rows]], -1),
+                          physics.Noise(*(v[rows] for v in noise)), env_config, config))
+    start = time.perf_counter()
+    with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+        results = pool.map(_reference_task, tasks, chunksize=1)
+    reference_seconds = time.perf_counter() - start
+    half = len(tasks) // 2
+    ref_same = np.zeros_like(mjx_stable)
+    ref_fresh = np.zeros_like(mjx_stable)
+    for target, chunk in ((ref_same, results[:half]), (ref_fresh, results[half:])):
+        for p, stable in zip(np.unique(pair), chunk):
+            target[pair == p] = stable
+
+    knife = np.abs(slack[pair, x, y]) < 1e-4
+    sim = ~is_floor
+    p_mjx, p_ref, p_fresh = mjx_stable.mean(1), ref_same.mean(1), ref_fresh.mean(1)
+    report = {
+        "device": device.device_kind, "jax": jax.__version__, "physics_config": dataclasses.asdict(config),
+        "env_config": dataclasses.asdict(env_config), "pairs": num_pairs, "cells": int(len(pair)),
+        "floor_cells": int(is_floor.sum()), "draws": args.draws, "mjx_seconds": mjx_seconds,
+        "reference_seconds": reference_seconds, "reference_workers": args.workers,
+        "knife_edge_fraction": float(knife[sim].mean()),
+        "a_same_draws": {
+            "all": float(np.mean(mjx_stable[sim] == ref_same[sim])),
+            "off_knife_edge": float(np.mean(mjx_stable[sim & ~knife] == ref_same[sim & ~knife])),
+            "on_knife_edge": float(np.mean(mjx_stable[sim & knife] == ref_same[sim & knife])) if (sim & knife).any() else None,
+        },
+        "b_probability": probability_agreement(p_mjx[sim], p_ref[sim]),
+        "c_noise_floor": {
+            "per_draw_agreement": float(np.mean(ref_fresh[sim] == ref_same[sim])),
+            **probability_agreement(p_fresh[sim], p_ref[sim]),
+        },
+        "floor_shortcut": {
+            "reference_stable_fraction": float(p_ref[is_floor].mean()) if is_floor.any() else None,
+            "mjx_stable_fraction": float(p_mjx[is_floor].mean()) if is_floor.any() else None,
+        },
+        "d_masks": {},
+        "by_source": {},
+    }
+    # (d): all sampled cells (floor cells are labelled 1 by the shortcut; the reference judges them too).
+    truth_denoised = p_ref >= 0.5
+    truth_single = ref_same[:, 0]
+    for name, predicted in (("support_rule", support[pair, x, y]), ("com_rule", com[pair, x, y]),
+                            ("mjx_denoised", p_mjx >= 0.5), ("mjx_single_draw", mjx_stable[:, 0]),
+                            ("reference_fresh_single_draw", ref_fresh[:, 0])):
+        report["d_masks"][name] = {"vs_denoised": classification(predicted, truth_denoised),
+                                   "vs_single_draw": classification(predicted, truth_single)}
+    source_name = np.asarray([sources[p][0] for p in pair])
+    source_fill = np.asarray([sources[p][1] for p in pair])
+    for name in ("random", "dbl", "hm"):
+        for level in args.fill_levels:
+            rows = sim & (source_name == name) & (source_fill == level)
+            if rows.any():
+                report["by_source"][f"{name}@{level}"] = {
+                    "cells": int(rows.sum()), "reference_stable": float(p_ref[rows].mean()),
+                    **probability_agreement(p_mjx[rows], p_ref[rows])}
+    print(f"device {device.device_kind}: MJX {mjx_seconds:.1f} s, C reference ({args.workers} workers) "
+          f"{reference_seconds:.1f} s")
+    print(f"(a) same draws: {100 * report['a_same_draws']['all']:.2f} % agree; off knife edge "
+          f"{100 * report['a_same_draws']['off_knife_edge']:.2f} %; on it "
+          f"{report['a_same_draws']['on_knife_edge']}")
+    print(f"(b) mean |dP| {report['b_probability']['mean_abs_dp']:.4f}; confident-cell agreement "
+          f"{report['b_probability']['confident_agreement']}")
+    print(f"(c) C vs C fresh draws: per draw {100 * report['c_noise_floor']['per_draw_agreement']:.2f} %, "
+          f"mean |dP| {report['c_noise_floor']['mean_abs_dp']:.4f}")
+    for name, scores in report["d_masks"].items():
+        d = scores["vs_denoised"]
+        print(f"(d) {name:28s} IoU {d['iou']:.3f} precision {d['precision']:.3f} recall {d['recall']:.3f} "
+              f"false-stable {d['false_stable_rate']:.3f}")
+    print(f"floor shortcut: reference stable on {report['floor_shortcut']['reference_stable_fraction']}")
+    if args.out:
+        atomic_write_json(args.out, report)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
