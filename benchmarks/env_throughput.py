@@ -9,9 +9,13 @@ its own), then timed over `--repeats` calls with `block_until_ready`; the figure
 batch * steps / seconds. Every env step counts one, the ones that end and restart an episode too.
 
 Jumanji is optional (`pip install -e .[bench]`): without it BinPack is reported as skipped, with
-the reason, and the palletjax figures are still measured.
+the reason, and the palletjax figures are still measured. Offline, `pip install --no-deps` these
+wheels: jumanji 1.1.2, dm-env 2.0, dm-tree 0.1.10, esquilax 2.1.0, jax-tqdm 0.4.1 (wants
+tqdm >= 4.70.1), gymnasium 1.4.0, farama-notifications 0.0.6; jumanji imports dm-tree (`tree`)
+without declaring it.
 
     python benchmarks/env_throughput.py --batch-sizes 1 16 256 --steps 20
+    python -m benchmarks.env_throughput ...   # from the repo root where palletjax is not installed
 """
 
 from __future__ import annotations
@@ -52,6 +56,7 @@ class Measurement:
     compile_s: float  # lower + XLA compile of the whole scan
     reset_s: float  # first call of the jitted batched reset, compile included
     run_s: list[float]  # wall seconds of each timed call
+    process_cpu_s: list[float]  # CPU seconds of this process (all threads) in each timed call
     steps_per_s: float  # median over the timed calls of batch * steps / seconds
     episodes_finished: int  # over the timed calls, all envs: a sanity check that resets happen
     mean_reward_per_step: float  # over the timed calls
@@ -152,11 +157,12 @@ def measure(reset: Callable, rollout: Rollout, batch: int, num_steps: int, repea
     # Warm-up call (allocations, thread pools); its carry seeds the timed calls, so these start
     # mid-episode rather than all from an empty pallet.
     state, observation, run_key, _, _ = jax.block_until_ready(compiled(state, observation, run_key))
-    run_s, total_reward, finished = [], 0.0, 0
+    run_s, cpu_s, total_reward, finished = [], [], 0.0, 0
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         state, observation, run_key, reward, done = jax.block_until_ready(compiled(state, observation, run_key))
         run_s.append(time.perf_counter() - start)
+        cpu_s.append(time.process_time() - cpu_start)
         total_reward += float(reward)
         finished += int(done)
     return Measurement(
@@ -164,6 +170,7 @@ def measure(reset: Callable, rollout: Rollout, batch: int, num_steps: int, repea
         compile_s=compile_s,
         reset_s=reset_s,
         run_s=run_s,
+        process_cpu_s=cpu_s,
         steps_per_s=statistics.median(batch * num_steps / seconds for seconds in run_s),
         episodes_finished=finished,
         mean_reward_per_step=total_reward / (batch * num_steps * repeats),
@@ -279,7 +286,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "jumanji_version": jumanji_version,
             "wrapper": "jumanji.wrappers.AutoResetWrapper",
             "planner": "random over action_mask",
-            "repr": None if binpack_env is None else repr(binpack_env.unwrapped),
+            # The env's own summary (item and EMS counts, reward), object addresses dropped.
+            "repr": None if binpack_env is None else re.sub(r" at 0x[0-9a-f]+", "", repr(binpack_env.unwrapped)),
         },
         "steps_per_call": args.steps,
         "repeats": args.repeats,

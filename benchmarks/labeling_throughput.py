@@ -86,7 +86,7 @@ def reference_rate(chosen, dims, masses, plan, env_config, config, params, worke
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--fill-levels", type=int, nargs="+", default=[10, 30, 50])
-    parser.add_argument("--pairs", type=int, default=64, help="(state, box) pairs per fill level")
+    parser.add_argument("--pairs", type=int, default=128, help="(state, box) pairs per fill level")
     parser.add_argument("--episodes", type=int, default=64, help="DBL episodes to draw states from")
     parser.add_argument("--chunks", type=int, nargs="+", default=[8192, 65536],
                         help="rollouts per MJX call (the batch size)")
@@ -118,39 +118,60 @@ def main(argv=None) -> int:
             report["rows"].append({"fill": level, "skipped": "no state with this many boxes"})
             continue
         chosen, dims, masses, distinct = found
+        total_cells = args.pairs * env_config.pallet_length * env_config.pallet_width
         for chunk in args.chunks:
             for draws in args.draws:
                 if draws > 1 and chunk != max(args.chunks):
                     continue
                 config = dataclasses.replace(base, num_draws=draws, max_rollouts_per_call=chunk)
                 labeller = labellers.setdefault(config, physics.Labeller(env_config, config, params))
+                plan = labeller.plan(chosen, dims)
+                pair, x, y = np.nonzero(np.asarray(plan.simulate))
+                simulated = len(pair)
+                # Exactly one full batch of `chunk` rollouts (cells repeated if too few): one shape.
+                cells_per_call = max(1, chunk // draws)
+                pick = np.resize(np.arange(simulated), cells_per_call)
+                batch = (pair[pick], x[pick] * env_config.pallet_width + y[pick])
                 start = time.perf_counter()
-                labels = labeller.label(jax.random.key(1), chosen, dims, masses)
-                jax.block_until_ready(labels.probability)
+                labeller.rollout_cells(jax.random.key(1), chosen, dims, masses, *batch)
                 first = time.perf_counter() - start
                 start = time.perf_counter()
-                labels = labeller.label(jax.random.key(2), chosen, dims, masses)
-                jax.block_until_ready(labels.probability)
+                stable = labeller.rollout_cells(jax.random.key(2), chosen, dims, masses, *batch)
                 seconds = time.perf_counter() - start
-                simulated = int(np.asarray(labels.simulated).sum())
-                cells = args.pairs * env_config.pallet_length * env_config.pallet_width
+                rollouts_per_s = cells_per_call * draws / seconds
+                simulated_per_s = cells_per_call / seconds
                 row = {"fill": level, "chunk": chunk, "draws": draws, "pairs": args.pairs,
-                       "distinct_states": distinct, "cells": cells, "simulated_cells": simulated,
-                       "rollouts": simulated * draws, "first_call_s": first, "seconds": seconds,
-                       "cells_per_s": cells / seconds, "simulated_cells_per_s": simulated / seconds,
-                       "rollouts_per_s": simulated * draws / seconds,
-                       "stable_fraction_simulated": float(np.asarray(labels.probability)[np.asarray(labels.simulated)].mean())
-                       if simulated else None}
+                       "distinct_states": distinct, "cells": total_cells, "simulated_cells": simulated,
+                       "batch_rollouts": cells_per_call * draws, "compile_and_first_call_s": first,
+                       "seconds": seconds, "rollouts_per_s": rollouts_per_s,
+                       "simulated_cells_per_s": simulated_per_s,
+                       # All L x W cells of the pairs take `simulated` simulated cells at this rate.
+                       "cells_per_s": total_cells * simulated_per_s / max(1, simulated),
+                       "stable_fraction_simulated": float(np.mean(stable))}
                 rows.append(row)
-                print(f"fill {level:2d} chunk {chunk:6d} K={draws}: {row['cells_per_s']:10.0f} cells/s "
-                      f"{row['simulated_cells_per_s']:9.0f} simulated/s {row['rollouts_per_s']:9.0f} rollouts/s "
-                      f"(first call {first:.1f} s, {simulated} simulated of {cells})", flush=True)
+                print(f"fill {level:2d} batch {chunk:6d} K={draws}: {row['cells_per_s']:10.0f} cells/s "
+                      f"{simulated_per_s:9.0f} simulated/s {rollouts_per_s:9.0f} rollouts/s "
+                      f"(compile+first {first:.1f} s; {simulated} of {total_cells} cells need simulating)",
+                      flush=True)
+        # End to end at the largest batch, K = 1: plan, compaction, rollouts, scatter.
+        config = dataclasses.replace(base, num_draws=1, max_rollouts_per_call=max(args.chunks))
+        labeller = labellers.setdefault(config, physics.Labeller(env_config, config, params))
+        labeller.label(jax.random.key(3), chosen, dims, masses)
+        start = time.perf_counter()
+        labels = labeller.label(jax.random.key(4), chosen, dims, masses)
+        jax.block_until_ready(labels.probability)
+        seconds = time.perf_counter() - start
+        end_to_end = {"fill": level, "end_to_end": True, "draws": 1, "chunk": max(args.chunks),
+                      "cells": total_cells, "seconds": seconds, "cells_per_s": total_cells / seconds}
+        rows.append(end_to_end)
+        print(f"fill {level:2d} end to end label(): {end_to_end['cells_per_s']:10.0f} cells/s", flush=True)
         if args.workers > 0 and args.reference_cells > 0:
             plan = labellers[next(iter(labellers))].plan(chosen, dims)
             ref = reference_rate(chosen, dims, masses, plan, env_config, base, params, args.workers,
                                  args.reference_cells, jax.random.key(3))
             report["reference"][str(level)] = ref
-            best = max(r["simulated_cells_per_s"] for r in rows if r.get("fill") == level and r["draws"] == 1)
+            best = max(r["simulated_cells_per_s"] for r in rows
+                       if r.get("fill") == level and r["draws"] == 1 and not r.get("end_to_end"))
             ref["mjx_best_simulated_cells_per_s"] = best
             ref["speedup"] = best / ref["cells_per_s"]
             print(f"fill {level:2d} C MuJoCo pool ({args.workers} processes, all boxes free): "

@@ -315,7 +315,10 @@ def scene_xml(num_free: int, num_static: int, config: PhysicsConfig) -> str:
 def scene_model(num_free: int, num_static: int, config: PhysicsConfig) -> tuple[mujoco.MjModel, mjx.Model]:
     """The compiled C model and its MJX copy for a scene layout (cached per layout and config)."""
     model = mujoco.MjModel.from_xml_string(scene_xml(num_free, num_static, config))
-    return model, mjx.put_model(model)
+    # Called first under a trace (simulate inside jit), put_model would cache tracers that leak into
+    # every later trace: build concrete arrays whatever the context.
+    with jax.ensure_compile_time_eval():
+        return model, mjx.put_model(model)
 
 
 def _box_inertia(half: jax.Array, mass: jax.Array) -> jax.Array:
@@ -443,12 +446,30 @@ class Labels(NamedTuple):
 
 
 class Labeller:
-    """Labels every cell of many (state, oriented box) pairs: compiled once per chunk size."""
+    """Labels every cell of many (state, oriented box) pairs: compiled once per chunk size.
 
-    def __init__(self, env_config: EnvConfig, config: PhysicsConfig = PhysicsConfig(), params: PhysicsParams = PhysicsParams()):
+    Rollouts are sharded over `devices` (default: every visible device, on every host after
+    `jax.distributed.initialize()`): each batch of cells is split evenly along a one-axis `Mesh`, the
+    states are replicated, and results come back in order. A rollout's noise depends only on
+    (key, pair, cell), so labels are identical on any number of devices.
+    """
+
+    def __init__(
+        self,
+        env_config: EnvConfig,
+        config: PhysicsConfig = PhysicsConfig(),
+        params: PhysicsParams = PhysicsParams(),
+        devices: int | None = None,
+    ):
+        available = jax.devices()
+        if devices is not None and not (1 <= devices <= len(available)):
+            raise ValueError(f"devices must be in 1..{len(available)} (the visible devices), got {devices}")
         self.env_config = env_config
         self.config = config
         self.params = params
+        self.mesh = jax.sharding.Mesh(np.asarray(available[: devices or len(available)]), ("cells",))
+        self._cells_sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec("cells"))
+        self._replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
         self._plan = jax.jit(jax.vmap(lambda s, d: plan_cells(s, d, env_config, config)))
         self._rollouts = jax.jit(
             lambda key, states, dims, masses, pair, cell: _cell_rollouts(
@@ -486,18 +507,46 @@ class Labeller:
     ) -> np.ndarray:
         """Simulate the given (pair index, flat cell) list: (M,) each -> (M, K) bool stable, in chunks."""
         num_cells = len(pair)
+        num_devices = self.mesh.size
         chunk = max(1, self.config.max_rollouts_per_call // self.config.num_draws)
+        key, states, dims, masses = jax.tree.map(
+            lambda leaf: self._put_any(leaf, self._replicated), (key, states, dims, masses)
+        )
         results = [np.zeros((0, self.config.num_draws), bool)]
         for begin in range(0, num_cells, chunk):
             size = min(chunk, num_cells - begin)
             padded = _bucket(size, chunk)  # few distinct shapes: few compilations
+            padded = -(-padded // num_devices) * num_devices  # an even split over the devices
             pair_chunk = np.zeros(padded, np.int32)
             cell_chunk = np.zeros(padded, np.int32)
             pair_chunk[:size] = pair[begin : begin + size]
             cell_chunk[:size] = cell[begin : begin + size]
-            stable = self._rollouts(key, states, dims, masses, jnp.asarray(pair_chunk), jnp.asarray(cell_chunk))
-            results.append(np.asarray(stable)[:size])
+            stable = self._rollouts(
+                key, states, dims, masses,
+                self._put(pair_chunk, self._cells_sharding), self._put(cell_chunk, self._cells_sharding),
+            )
+            results.append(_gather(stable)[:size])
         return np.concatenate(results)
+
+    @staticmethod
+    def _put(array: np.ndarray, sharding: jax.sharding.NamedSharding) -> jax.Array:
+        """A global array from a host array every process holds in full (works across hosts)."""
+        return jax.make_array_from_callback(array.shape, sharding, lambda index: array[index])
+
+    def _put_any(self, leaf, sharding: jax.sharding.NamedSharding) -> jax.Array:
+        """`_put` for any leaf, typed PRNG keys included."""
+        if isinstance(leaf, jax.Array) and jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(self._put(np.asarray(jax.random.key_data(leaf)), sharding))
+        return self._put(np.asarray(leaf), sharding)
+
+
+def _gather(array: jax.Array) -> np.ndarray:
+    """The whole of a (possibly multi-host) sharded array on this host."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(array, tiled=True))
+    return np.asarray(array)
 
 
 def _bucket(size: int, chunk: int) -> int:

@@ -28,6 +28,7 @@ from conftest import (
     with_boxes,
     with_heightmap,
 )
+from palletjax import geometry
 from palletjax.env import AutoReset, Palletization, decode_action, encode_action, validate_action
 from palletjax.heuristics import make_planner
 from palletjax.rollout import make_run_episodes
@@ -646,12 +647,13 @@ def test_env_config_errors_name_the_field(overrides, field):
 
 
 def test_env_config_accepts_a_box_that_fits_only_when_turned():
-    config = EnvConfig(pallet_length=20, pallet_width=30, height_limit=10, box_sizes=((25, 5, 5),), box_counts=(1,))
-    env = Palletization(config)
-    _, timestep = jax.jit(env.reset)(jax.random.PRNGKey(0))
-    mask = np.asarray(timestep.observation.geometric_mask[0])
-    # Only orientations with the 25 along y (2: 5x25x5, 4: 5x25x5) fit.
-    assert [bool(mask[o].any()) for o in range(6)] == [False, False, True, False, True, False]
+    config = EnvConfig(pallet_length=8, pallet_width=12, height_limit=4, box_sizes=((10, 2, 3),), box_counts=(1,))
+    geometric = jax.jit(geometry.buffer_geometric_mask, static_argnums=3)(
+        jnp.zeros((8, 12), jnp.int32), jnp.array([[10, 2, 3]]), jnp.array([True]), config
+    )
+    # Only the 10 along y and the 3 or 2 up fit: orientation 2 (2x10x3) and 4 (3x10x2).
+    assert [bool(geometric[0, o].any()) for o in range(6)] == [False, False, True, False, True, False]
+    assert int(geometric[0, 2].sum()) == (8 - 2 + 1) * (12 - 10 + 1)
 
 
 @pytest.mark.parametrize(

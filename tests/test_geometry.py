@@ -118,7 +118,8 @@ def test_resting_height_is_the_max_under_the_footprint():
 def test_floor_is_fully_supported_and_every_rule_accepts():
     for x, y in [(0, 0), (7, 9), (15, 17)]:
         assert facts(empty(), x, y) == {
-            "resting": 0, "support": 80, "corners": 4, "com": True, "geometric": True, "rule": True,
+            "resting": 0, "support": 80, "corners": 4, "com": True, "com_slack": 4.0, "geometric": True,
+            "rule": True,
         }  # fmt: skip
         assert mask_values(observed(empty()), x, y) == (True, True, True)
 
@@ -146,21 +147,22 @@ def tower_scene() -> np.ndarray:
 
 
 @pytest.mark.parametrize(
-    "shift, support, corners, rule, com",
+    "shift, support, corners, rule, com, slack",
     [
-        (0, 80, 4, True, True),  # exactly on the tower
-        (1, 72, 2, False, True),  # 90 % but only the 2 corners at x = 6: > 80 % needs 3
-        (3, 56, 2, False, True),  # 70 %, 2 corners; centre x 13 < 15
-        (4, 48, 2, False, True),  # 60 %: centre x 14 strictly inside
-        (5, 40, 2, False, False),  # half off: centre x 15 exactly on the edge counts as outside
-        (6, 32, 2, False, False),  # centre x 16 past the edge
+        (0, 80, 4, True, True, 4.0),  # exactly on the tower; the centre is 4 in from the y edges
+        (1, 72, 2, False, True, 4.0),  # 90 % but only the 2 corners at x = 6: > 80 % needs 3
+        (3, 56, 2, False, True, 2.0),  # 70 %, 2 corners; centre x 13 < 15
+        (4, 48, 2, False, True, 1.0),  # 60 %: centre x 14 strictly inside
+        (5, 40, 2, False, False, 0.0),  # half off: centre x 15 exactly on the edge counts as outside
+        (6, 32, 2, False, False, -1.0),  # centre x 16 past the edge
     ],
 )
-def test_overhang_off_a_tower(shift, support, corners, rule, com):
+def test_overhang_off_a_tower(shift, support, corners, rule, com, slack):
     heightmap = tower_scene()
     x, y = 5 + shift, 5
     assert facts(heightmap, x, y) == {
-        "resting": 6, "support": support, "corners": corners, "com": com, "geometric": True, "rule": rule,
+        "resting": 6, "support": support, "corners": corners, "com": com, "com_slack": slack, "geometric": True,
+        "rule": rule,
     }  # fmt: skip
     assert mask_values(observed(heightmap), x, y) == (True, rule, com)
 
@@ -195,7 +197,7 @@ def test_bridge_across_two_wide_towers_is_accepted():
     # Box at (2, 3): footprint x 2..11, y 3..10. Supported 4*8 + 4*8 = 64 cells (80 %), all 4 corners
     # on a tower: > 60 % with 4 corners passes. Centre (7, 7) in the hull [2, 12] x [3, 11].
     assert facts(heightmap, 2, 3) == {
-        "resting": 4, "support": 64, "corners": 4, "com": True, "geometric": True, "rule": True,
+        "resting": 4, "support": 64, "corners": 4, "com": True, "com_slack": 4.0, "geometric": True, "rule": True,
     }  # fmt: skip
     assert mask_values(observed(heightmap), 2, 3) == (True, True, True)
 
@@ -206,7 +208,7 @@ def test_bridge_across_two_narrow_towers_is_exactly_sixty_percent_and_rejected()
     heightmap[9:12, 3:11] = 4  # 3 wide, gap x 5..8
     # 48 of 80 cells = 60 % exactly: the paper's strict '>' rejects even with all 4 corners.
     assert facts(heightmap, 2, 3) == {
-        "resting": 4, "support": 48, "corners": 4, "com": True, "geometric": True, "rule": False,
+        "resting": 4, "support": 48, "corners": 4, "com": True, "com_slack": 4.0, "geometric": True, "rule": False,
     }  # fmt: skip
     assert mask_values(observed(heightmap), 2, 3) == (True, False, True)
 
@@ -218,9 +220,9 @@ def test_big_box_centred_on_a_small_tower_support_rejects_com_accepts():
     heightmap = empty()
     heightmap[10:16, 10:16] = 6  # a 6x6x6 box on x 10..15, y 10..15, centre (13, 13)
     # The 10x8 footprint centred on it: corner (13 - 5, 13 - 4) = (8, 9), footprint x 8..17, y 9..16.
-    # 36 of 80 cells (45 %) supported, none of the 4 corners; the centre (13, 13) is strictly inside.
+    # 36 of 80 cells (45 %) supported, none of the 4 corners; the centre (13, 13) is 3 in inside.
     assert facts(heightmap, 8, 9) == {
-        "resting": 6, "support": 36, "corners": 0, "com": True, "geometric": True, "rule": False,
+        "resting": 6, "support": 36, "corners": 0, "com": True, "com_slack": 3.0, "geometric": True, "rule": False,
     }  # fmt: skip
     assert mask_values(observed(heightmap), 8, 9) == (True, False, True)
 
@@ -262,8 +264,10 @@ SQUARE_CONFIG = EnvConfig(
 )
 
 
-@pytest.mark.parametrize("diagonal, support, corners, com", [(8, 45, 1, False), (9, 55, 3, True)])
-def test_com_rule_uses_the_hull_of_a_staircase(diagonal, support, corners, com):
+@pytest.mark.parametrize(
+    "diagonal, support, corners, com, slack", [(8, 45, 1, False, 0.0), (9, 55, 3, True, 1 / np.sqrt(2))]
+)
+def test_com_rule_uses_the_hull_of_a_staircase(diagonal, support, corners, com, slack):
     # Supported cells (1 + i, 1 + j) with i + j <= diagonal under a 10x10 box at (1, 1): the hull's
     # diagonal edge is i + j = diagonal + 2 (in box coordinates), the centre (5, 5) has i + j = 10.
     # Both staircases span the whole footprint, so a bounding-box test would accept both.
@@ -273,6 +277,7 @@ def test_com_rule_uses_the_hull_of_a_staircase(diagonal, support, corners, com):
             if i + j <= diagonal:
                 heightmap[1 + i, 1 + j] = 3
     got = facts(heightmap, 1, 1, dims=(10, 10, 2), config=SQUARE_CONFIG)
+    assert got.pop("com_slack") == pytest.approx(slack, abs=1e-6)  # distance to the diagonal edge
     assert got == {
         "resting": 3, "support": support, "corners": corners, "com": com, "geometric": True, "rule": False,
     }  # fmt: skip

@@ -1,0 +1,67 @@
+"""The `palletjax evaluate` console script on a tiny configuration."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from palletjax import cli
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# 10 boxes (2 of each paper size) on a 12 x 12 x 12 pallet: the 10x8x6 still fits.
+TINY_ARGS = ["--episodes", "2", "--batch", "2", "--box-counts", "2", "2", "2", "2", "2", "--pallet", "12", "12", "12"]
+
+
+def test_evaluate_writes_a_report_and_a_picture(tmp_path, capsys):
+    report_path, picture_path = tmp_path / "out" / "report.json", tmp_path / "pallet.png"
+    code = cli.main(["evaluate", *TINY_ARGS, "--planner", "dbl", "--seed", "3",
+                     "--json", str(report_path), "--render", str(picture_path)])  # fmt: skip
+    assert code == 0
+    report = json.loads(report_path.read_text())
+    per_episode = report["per_episode"]
+    assert len(per_episode["utilisation"]) == 2 and len(per_episode["boxes_placed"]) == 2
+    for name in ("utilisation", "boxes_placed"):
+        values = np.asarray(per_episode[name], float)
+        stats = report[name]
+        assert set(stats) == {"mean", "std", "min", "max"}
+        assert stats["mean"] == pytest.approx(values.mean())
+        assert stats["std"] == pytest.approx(values.std())
+        assert stats["min"] == pytest.approx(values.min()) and stats["max"] == pytest.approx(values.max())
+    assert all(1 <= n <= 10 for n in per_episode["boxes_placed"])
+    assert all(0.0 < u <= 1.0 for u in per_episode["utilisation"])
+    # Utilisation is a whole number of cubic inches over 12^3.
+    for u in per_episode["utilisation"]:
+        assert u * 12**3 == pytest.approx(round(u * 12**3), abs=1e-3)
+    assert report["planner"] == "dbl" and report["episodes"] == 2 and report["seed"] == 3
+    assert report["config"]["box_counts"] == [2, 2, 2, 2, 2]
+    assert report["config"]["pallet_length"] == 12
+    assert picture_path.read_bytes()[:8] == PNG_SIGNATURE
+    assert picture_path.stat().st_size > 1000
+    output = capsys.readouterr().out
+    assert "utilisation" in output and str(report_path) in output
+
+
+@pytest.mark.parametrize(
+    "argv, field",
+    [
+        (["--buffer", "7"], "buffer_size must be in 1..5"),
+        (["--buffer", "0"], "buffer_size"),
+        (["--box-counts", "2", "2"], "box_counts has 2 entries but box_sizes has 5"),
+        (["--pallet", "5", "5", "5"], "box_sizes[0]=(10, 8, 6) fits the 5x5x5 pallet in no orientation"),
+        (["--episodes", "0"], "--episodes must be >= 1"),
+    ],
+)
+def test_bad_arguments_exit_with_code_2_and_name_the_field(argv, field, capsys):
+    assert cli.main(["evaluate", *argv]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("palletjax evaluate: error:")
+    assert field in error
+
+
+def test_unknown_planner_is_an_argparse_error(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["evaluate", "--planner", "greedy"])
+    assert exit_info.value.code == 2
+    assert "greedy" in capsys.readouterr().err

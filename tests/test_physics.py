@@ -1,0 +1,459 @@
+"""Physics stability labels: hand scenes settled in MJX and in C MuJoCo, labels, and the physics judge.
+
+Scenes are built by placing boxes with the environment and a judge that accepts everything, on a
+16 x 16 x 18 in pallet with two box sizes: a 6x6x6 cube (size 0, the "tower") and a 10x8x6 brick
+(size 1), both in orientation 0 (dims along x, y, z as listed). Box centres are then integers, and
+the support edges are cell edges, so a centre is either on the edge of its support (the knife edge,
+decided by the noise) or at least 1 in from it.
+
+MJX on the CPU is slow to compile (tens of seconds per distinct program), so every MJX program here
+is built once per module: the labeller (0.4 s settle, K = 2 draws), a cell-level rollout function at
+twice that settle time (hand scenes and the settle-time check) and the environment's physics step.
+JAX on the CPU has been seen to deadlock in MJX batches: asynchronous dispatch is off, batches stay
+at most 64 rollouts, and every test carries a timeout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+
+from palletjax import geometry, physics
+from palletjax.env import Judgement, Palletization, encode_action
+from palletjax.physics import Labeller, Noise, PhysicsConfig, PhysicsJudge, PhysicsParams
+from palletjax.types import EnvConfig
+
+jax.config.update("jax_cpu_enable_async_dispatch", False)
+
+pytestmark = pytest.mark.timeout(300)
+
+CUBE, BRICK = 0, 1  # size indices
+CUBE_DIMS = np.array([6, 6, 6])
+BRICK_DIMS = np.array([10, 8, 6])
+ENV = EnvConfig(
+    pallet_length=16,
+    pallet_width=16,
+    height_limit=18,
+    box_sizes=((6, 6, 6), (10, 8, 6)),
+    box_counts=(4, 4),
+    buffer_size=1,
+)
+# Small local scenes; floor cells simulated too, so every fully feasible grid has 7 x 9 = 63 brick
+# cells: with K = 2 and 64 rollouts a call, always chunks of 32 cells (one compiled shape).
+CONFIG = PhysicsConfig(
+    max_free=3, max_static=2, settle_time=0.4, num_draws=2, skip_floor=False, max_rollouts_per_call=64
+)
+LONG_CONFIG = dataclasses.replace(CONFIG, settle_time=2 * CONFIG.settle_time)
+NOISY = PhysicsParams()  # the paper's 0.05 in, 5 deg
+QUIET = PhysicsParams(noise_xy_std=0.0, noise_yaw_std=0.0)
+KEY = jax.random.PRNGKey(7)
+TOWER_MASS, BRICK_MASS = 2.0, 3.0  # kg
+KNIFE_EDGE = 0.5  # in: a centre closer than this to the edge of its support hull is on the knife edge
+
+
+# -- scene building ------------------------------------------------------------------------------
+
+
+def accept_all(key, candidate, placement, features) -> Judgement:
+    """A permissive judge: every geometric placement stands at its nominal pose."""
+    del key, placement, features
+    return Judgement(jnp.bool_(True), candidate.placed_position, candidate.placed_quaternion)
+
+
+_BUILDER = Palletization(ENV, stability=accept_all)
+_builder_step = jax.jit(_BUILDER.step)
+
+
+def queue_state(env: Palletization, sizes, masses):
+    """A fresh state whose boxes arrive in the order `sizes` with `masses` (kg); the rest are cubes."""
+    padding = ENV.num_boxes - len(sizes)
+    state = env.initial_state(jax.random.PRNGKey(0))
+    return state.replace(
+        queue_sizes=jnp.asarray(list(sizes) + [CUBE] * padding, jnp.int32),
+        queue_masses=jnp.asarray(list(masses) + [1.0] * padding, jnp.float32),
+    )
+
+
+def action(x: int, y: int) -> jax.Array:
+    """Slot 0, orientation 0, corner (x, y)."""
+    return jnp.int32(encode_action(0, 0, x, y, ENV))
+
+
+def build(*boxes):
+    """A state with boxes (size, x, y, mass kg) placed in order at their nominal poses."""
+    state = queue_state(_BUILDER, [b[0] for b in boxes], [b[3] for b in boxes])
+    for size, x, y, _ in boxes:
+        slot_size = int(state.queue_sizes[state.buffer_index[0]])
+        assert slot_size == size
+        state, timestep = _builder_step(state, action(x, y))
+        assert bool(timestep.placed_ok), f"could not place size {size} at {(x, y)}"
+    return state
+
+
+def tower_scene():
+    """A cube tower on cells 5..11 x 5..11 (centre (8, 8), top at 6 in)."""
+    return build((CUBE, 5, 5, TOWER_MASS))
+
+
+def bridge_scene():
+    """Two cube towers on x 1..7 and 9..15 (a 2 in gap), y 4..10."""
+    return build((CUBE, 1, 4, TOWER_MASS), (CUBE, 9, 4, TOWER_MASS))
+
+
+def step_scene():
+    """A cube tower beside a brick lying on the floor, both 6 in tall: a flat but L-shaped support."""
+    return build((CUBE, 2, 2, TOWER_MASS), (BRICK, 6, 8, BRICK_MASS))
+
+
+def stack(states):
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *states)
+
+
+# -- reference geometry --------------------------------------------------------------------------
+
+
+def support_distance(heightmap, dims, cell) -> float:
+    """Signed distance (in) of the box centre from the convex hull of its supported cells; < 0 inside.
+
+    Supported cells are the footprint cells at the resting height (the max under the footprint).
+    """
+    heightmap = np.asarray(heightmap)
+    x, y = cell
+    length, width = int(dims[0]), int(dims[1])
+    window = heightmap[x : x + length, y : y + width]
+    rows, columns = np.nonzero(window == window.max())
+    corners = np.concatenate([np.stack([rows + a, columns + b], -1) for a in (0, 1) for b in (0, 1)])
+    hull = ConvexHull(corners)
+    centre = np.array([length / 2.0, width / 2.0])
+    return float(np.max(hull.equations[:, :2] @ centre + hull.equations[:, 2]))
+
+
+def knife_edge(heightmap, dims, cells) -> np.ndarray:
+    """(M,) bool: the cells whose box centre lies within KNIFE_EDGE of its support boundary."""
+    return np.array([abs(support_distance(heightmap, dims, cell)) < KNIFE_EDGE for cell in cells])
+
+
+def feasible_cells(dims) -> np.ndarray:
+    """(L, W) bool: corner cells whose footprint lies on the pallet (the height limit not counted)."""
+    cells_x = np.arange(ENV.pallet_length)[:, None]
+    cells_y = np.arange(ENV.pallet_width)[None, :]
+    return (cells_x + dims[0] <= ENV.pallet_length) & (cells_y + dims[1] <= ENV.pallet_width)
+
+
+def zero_noise(num_cells: int, num_draws: int = CONFIG.num_draws) -> Noise:
+    zeros = np.zeros((num_cells, num_draws))
+    return Noise(zeros, zeros, zeros)
+
+
+def labeller_noise(key, pair: int, cells, params=NOISY) -> Noise:
+    """(M, K) draws the labeller uses for pair `pair` and cells (M, 2)."""
+    flat = jnp.asarray([int(x) * ENV.pallet_width + int(y) for x, y in cells], jnp.int32)
+    draws = jax.vmap(lambda cell: physics.cell_noise(key, jnp.int32(pair), cell, CONFIG.num_draws, params))(flat)
+    return Noise(*(np.asarray(part) for part in draws))
+
+
+# -- MJX and C rollouts on chosen cells ------------------------------------------------------------
+
+ROLLOUT_BATCH = 8  # cells per call: 8 x K = 16 rollouts
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _cell_stable(states, dims, masses, cells, dx, dy, yaw, config):
+    """(M,) scenes, (M, K) draws -> (M, K) bool MJX verdicts (the labeller's path, draws given)."""
+
+    def one(state, box, mass, cell, dx, dy, yaw):
+        resting = geometry.resting_height(state.heightmap, box, ENV)[cell[0], cell[1]]
+        corner = jnp.stack([cell[0], cell[1], resting])
+
+        def draw(dx, dy, yaw):
+            scene = physics.local_scene(state, corner, box, mass, Noise(dx, dy, yaw), ENV, config)
+            return physics.simulate(scene, config).stable
+
+        return jax.vmap(draw)(dx, dy, yaw)
+
+    return jax.vmap(one)(states, dims, masses, cells, dx, dy, yaw)
+
+
+def mjx_stable(state, dims, mass, cells, noise: Noise, config=LONG_CONFIG) -> np.ndarray:
+    """(M, K) bool: MJX verdicts of the box dims (3,) at cells (M, 2) under draws (M, K)."""
+    cells = np.asarray(cells, np.int32).reshape(-1, 2)
+    count = len(cells)
+    padded = -(-count // ROLLOUT_BATCH) * ROLLOUT_BATCH
+    index = np.minimum(np.arange(padded), count - 1)  # pad by repeating the last cell
+    noise = [np.asarray(part, np.float32).reshape(count, -1)[index] for part in noise]
+    results = []
+    for begin in range(0, padded, ROLLOUT_BATCH):
+        chunk = slice(begin, begin + ROLLOUT_BATCH)
+        results.append(
+            _cell_stable(
+                stack([state] * ROLLOUT_BATCH),
+                jnp.asarray(np.tile(dims, (ROLLOUT_BATCH, 1)), jnp.int32),
+                jnp.full((ROLLOUT_BATCH,), mass, jnp.float32),
+                jnp.asarray(cells[index[chunk]]),
+                *(jnp.asarray(part[chunk]) for part in noise),
+                config=config,
+            )
+        )
+    return np.concatenate([np.asarray(r) for r in results])[:count]
+
+
+def c_stable(state, dims, mass, cells, noise: Noise, config=LONG_CONFIG) -> np.ndarray:
+    """(M, K) bool: C MuJoCo verdicts with every box free."""
+    cells = np.asarray(cells).reshape(-1, 2)
+    return physics.reference_stability(state, np.asarray(dims), mass, cells, noise, ENV, config)
+
+
+def quiet_verdicts(state, dims, mass, cell) -> tuple[bool, bool]:
+    """(MJX, C) verdicts of one zero-noise placement; both draws must agree with each other."""
+    noise = zero_noise(1)
+    in_mjx, in_c = mjx_stable(state, dims, mass, [cell], noise)[0], c_stable(state, dims, mass, [cell], noise)[0]
+    assert in_mjx[0] == in_mjx[1] and in_c[0] == in_c[1], "identical zero-noise draws disagree"
+    return bool(in_mjx[0]), bool(in_c[0])
+
+
+# -- fixtures --------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def labeller() -> Labeller:
+    return Labeller(ENV, CONFIG, NOISY)
+
+
+def label_one(labeller, key, state, dims=BRICK_DIMS, mass=BRICK_MASS):
+    return labeller.label(key, stack([state]), jnp.asarray([dims]), jnp.asarray([mass]))
+
+
+@pytest.fixture(scope="module")
+def tower():
+    return tower_scene()
+
+
+@pytest.fixture(scope="module")
+def tower_labels(labeller, tower):
+    return label_one(labeller, KEY, tower)
+
+
+# -- hand scenes: MJX and C agree, the support rule does not ---------------------------------------
+
+
+def test_box_on_the_floor_is_stable(labeller):
+    empty = build()
+    labels = label_one(labeller, KEY, empty)
+    feasible = feasible_cells(BRICK_DIMS)
+    assert feasible.sum() == 63
+    # skip_floor=False: every feasible cell was simulated, and every one stood.
+    np.testing.assert_array_equal(np.asarray(labels.simulated[0]), feasible)
+    np.testing.assert_array_equal(np.asarray(labels.probability[0]), feasible.astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(labels.hard[0]), feasible)
+    cells = np.array([[0, 0], [3, 4], [6, 8]])
+    noise = labeller_noise(KEY, 0, cells)
+    assert c_stable(empty, BRICK_DIMS, BRICK_MASS, cells, noise, CONFIG).all()
+
+
+def test_brick_centred_on_a_narrow_tower_is_stable_though_the_support_rule_rejects_it(tower):
+    cell = (3, 4)  # brick on x 3..13, y 4..12: centre (8, 8), the tower's centre; 36 of 80 cells supported
+    features = geometry.placement_features(tower.heightmap, jnp.asarray(BRICK_DIMS), ENV)
+    assert int(features.resting_height[cell]) == 6
+    assert int(features.support_count[cell]) == 36
+    assert not bool(geometry.support_rule(features, jnp.asarray(BRICK_DIMS))[cell])
+    assert quiet_verdicts(tower, BRICK_DIMS, BRICK_MASS, cell) == (True, True)
+
+
+def test_brick_centred_past_the_tower_edge_falls(tower):
+    cell = (8, 4)  # centre x = 13, 2 in past the tower edge at 11
+    assert support_distance(tower.heightmap, BRICK_DIMS, cell) == pytest.approx(2.0)
+    assert quiet_verdicts(tower, BRICK_DIMS, BRICK_MASS, cell) == (False, False)
+
+
+def test_brick_bridging_two_towers_is_stable():
+    bridge = bridge_scene()
+    cell = (3, 3)  # brick on x 3..13 (4 in on each tower, centre 8 over the gap), y 3..11
+    corner = jnp.asarray([cell[0], cell[1], 6])
+    scene = physics.local_scene(
+        bridge, corner, jnp.asarray(BRICK_DIMS), jnp.float32(BRICK_MASS), Noise(0.0, 0.0, 0.0), ENV, CONFIG
+    )
+    assert sorted(np.asarray(scene.free_index).tolist()) == [-1, 0, 1]  # the new box and both towers
+    assert quiet_verdicts(bridge, BRICK_DIMS, BRICK_MASS, cell) == (True, True)
+
+
+def test_heavy_box_on_the_overhang_of_a_balanced_light_box_topples_it():
+    # Tower on x 2..8; a 0.5 kg brick on x 2..12 (centre 7: 1 in inside the tower edge at 8) stands.
+    balanced = build((CUBE, 2, 3, TOWER_MASS), (BRICK, 2, 2, 0.5))
+    overhang, over_tower = (6, 3), (2, 3)  # cube centre x = 9 (past the tower edge) or 5 (over it)
+    corner = jnp.asarray([overhang[0], overhang[1], 12])
+    scene = physics.local_scene(
+        balanced, corner, jnp.asarray(CUBE_DIMS), jnp.float32(10.0), Noise(0.0, 0.0, 0.0), ENV, CONFIG
+    )
+    free = np.asarray(scene.free_index).tolist()
+    assert 1 in free, f"the light brick (index 1) must be free, free_index={free}"
+    assert np.asarray(scene.free_mass)[free.index(1)] == pytest.approx(0.5)
+    # The cube lies fully on the brick: the heightmap rule sees nothing wrong.
+    features = geometry.placement_features(balanced.heightmap, jnp.asarray(CUBE_DIMS), ENV)
+    assert bool(geometry.support_rule(features, jnp.asarray(CUBE_DIMS))[overhang])
+    # 10 kg on the overhang: the combined centre (x = 8.9) leaves the tower and the brick tips.
+    assert quiet_verdicts(balanced, CUBE_DIMS, 10.0, overhang) == (False, False)
+    # Controls: the same 10 kg over the tower, or 0.1 kg on the overhang (combined x = 7.3), stand.
+    assert quiet_verdicts(balanced, CUBE_DIMS, 10.0, over_tower) == (True, True)
+    assert quiet_verdicts(balanced, CUBE_DIMS, 0.1, overhang) == (True, True)
+
+
+# -- labels ----------------------------------------------------------------------------------------
+
+
+def test_labels_match_the_c_reference_under_the_same_draws(labeller, tower_labels):
+    scenes = [tower_scene(), bridge_scene(), step_scene()]
+    labels = labeller.label(KEY, stack(scenes), jnp.asarray([BRICK_DIMS] * 3), jnp.asarray([BRICK_MASS] * 3))
+    # Draws depend on (key, pair, cell) only: the tower, pair 0 here, is labelled as on its own.
+    np.testing.assert_array_equal(np.asarray(labels.probability[0]), np.asarray(tower_labels.probability[0]))
+    compared, on_edge = 0, 0
+    for pair, scene in enumerate(scenes):
+        cells = np.argwhere(np.asarray(labels.simulated[pair]))
+        reference = c_stable(scene, BRICK_DIMS, BRICK_MASS, cells, labeller_noise(KEY, pair, cells), CONFIG)
+        in_mjx = np.asarray(labels.probability[pair])[cells[:, 0], cells[:, 1]]
+        clear = ~knife_edge(scene.heightmap, BRICK_DIMS, cells)
+        mismatch = cells[clear & (in_mjx != reference.mean(axis=1))]
+        assert len(mismatch) == 0, f"scene {pair}: MJX and C disagree off the knife edge at {mismatch.tolist()}"
+        compared += clear.sum()
+        on_edge += (~clear).sum()
+        assert 0 < reference[clear].mean() < 1, "each scene needs stable and unstable cells off the edge"
+    assert compared >= 100 and on_edge >= 10
+
+
+def test_same_key_same_labels_and_other_keys_other_draws(labeller, tower, tower_labels):
+    again = label_one(labeller, KEY, tower)
+    for field in ("probability", "hard", "simulated"):
+        np.testing.assert_array_equal(np.asarray(getattr(again, field)), np.asarray(getattr(tower_labels, field)))
+    other_key = jax.random.PRNGKey(8)
+    cells = np.argwhere(np.asarray(tower_labels.simulated[0]))
+    assert not np.allclose(labeller_noise(KEY, 0, cells).dx, labeller_noise(other_key, 0, cells).dx)
+    other = label_one(labeller, other_key, tower)
+    edge = knife_edge(tower.heightmap, BRICK_DIMS, cells)
+    first, second = (np.asarray(l.probability[0])[cells[:, 0], cells[:, 1]] for l in (tower_labels, other))
+    # The noise decides the knife edge: other draws give other labels there, and only there.
+    assert np.any(first[edge] != second[edge])
+    np.testing.assert_array_equal(first[~edge], second[~edge])
+
+
+def test_doubling_the_settle_time_keeps_labels_off_the_knife_edge(tower, tower_labels):
+    cells = np.argwhere(np.asarray(tower_labels.simulated[0]))
+    longer = mjx_stable(tower, BRICK_DIMS, BRICK_MASS, cells, labeller_noise(KEY, 0, cells), LONG_CONFIG)
+    shorter = np.asarray(tower_labels.probability[0])[cells[:, 0], cells[:, 1]]
+    clear = ~knife_edge(tower.heightmap, BRICK_DIMS, cells)
+    assert 0 < shorter[clear].mean() < 1
+    mismatch = cells[clear & (longer.mean(axis=1) != shorter)]
+    assert len(mismatch) == 0, f"settle {CONFIG.settle_time} s and {LONG_CONFIG.settle_time} s disagree at {mismatch.tolist()}"
+
+
+def test_cells_decided_without_simulation():
+    # Two cubes stacked on x, y 10..16 (top 12 in); the brick stood on its end (10 in tall).
+    tall = build((CUBE, 10, 10, TOWER_MASS), (CUBE, 10, 10, TOWER_MASS))
+    dims = np.array([8, 6, 10])
+    skipping = Labeller(ENV, dataclasses.replace(CONFIG, skip_floor=True), NOISY)
+
+    def no_rollouts(*args):
+        raise AssertionError("no cell of this scene needs simulating")
+
+    skipping._rollouts = no_rollouts
+    labels = label_one(skipping, KEY, tall, dims)
+    heightmap = np.asarray(tall.heightmap)
+    on_pallet = feasible_cells(dims)
+    resting = np.zeros_like(heightmap)
+    for x, y in np.argwhere(on_pallet):
+        resting[x, y] = heightmap[x : x + dims[0], y : y + dims[1]].max()
+    floor = on_pallet & (resting == 0)
+    over_limit = on_pallet & (resting + dims[2] > ENV.height_limit)
+    assert floor.any() and over_limit.any() and (~on_pallet).any()
+    assert np.all(floor | over_limit | ~on_pallet)
+    assert not np.asarray(labels.simulated).any()
+    np.testing.assert_array_equal(np.asarray(labels.probability[0]), floor.astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(labels.hard[0]), floor)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("timestep", 0.0),
+        ("settle_time", 10.0),
+        ("solver_iterations", 0),
+        ("friction", -0.1),
+        ("max_free", 0),
+        ("max_static", -1),
+        ("move_threshold", -1.0),
+        ("num_draws", 0),
+        ("hard_threshold", 1.5),
+        ("max_rollouts_per_call", 0),
+    ],
+)
+def test_bad_physics_config_names_the_field(field, value):
+    with pytest.raises(ValueError, match=f"PhysicsConfig.{field}"):
+        PhysicsConfig(**{field: value})
+
+
+# -- the environment's physics judge --------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def physics_env():
+    env = Palletization(ENV, stability=PhysicsJudge(ENV, CONFIG, NOISY))
+    step = jax.jit(chex.assert_max_traces(env.step, n=1))
+    start = queue_state(env, [CUBE, BRICK, BRICK], [TOWER_MASS, BRICK_MASS, BRICK_MASS])
+    first, timestep = step(start, action(5, 5))  # the tower, on the floor: simulated too
+    assert bool(timestep.placed_ok) and float(timestep.reward) > 0
+    return env, step, first
+
+
+def test_physics_judge_writes_settled_poses_back(physics_env):
+    _, step, first = physics_env
+    tower_nominal = np.array([8.0, 8.0, 3.0])
+    tower_first = np.asarray(first.placed_position[0])
+    assert np.linalg.norm(tower_first - tower_nominal) < CONFIG.move_threshold
+    assert not np.array_equal(tower_first, tower_nominal)
+
+    second, timestep = step(first, action(3, 4))  # the brick centred on the tower
+    assert bool(timestep.placed_ok) and not bool(timestep.done)
+    assert float(timestep.reward) == pytest.approx(10 * 8 * 6 / ENV.max_volume)
+    assert int(second.num_placed) == 2
+    brick = np.asarray(second.placed_position[1])
+    brick_nominal = np.array([8.0, 8.0, 9.0])
+    assert np.linalg.norm(brick - brick_nominal) < CONFIG.move_threshold
+    assert not np.array_equal(brick, brick_nominal)  # noise and settling moved it a little
+    assert not np.allclose(np.asarray(second.placed_quaternion[1]), [1.0, 0.0, 0.0, 0.0], atol=1e-6)
+    # The carrier's pose was updated by the second rollout, and stayed close to where it was.
+    tower_second = np.asarray(second.placed_position[0])
+    assert not np.array_equal(tower_second, tower_first)
+    assert np.linalg.norm(tower_second - tower_nominal) < CONFIG.move_threshold
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(second.placed_quaternion[:2]), axis=-1), 1.0, atol=1e-5)
+    # Slots not simulated keep their poses.
+    np.testing.assert_array_equal(np.asarray(second.placed_position[2:]), np.asarray(first.placed_position[2:]))
+
+
+def test_physics_judge_ends_the_episode_on_a_fall(physics_env):
+    _, step, first = physics_env
+    fallen, timestep = step(first, action(8, 4))  # brick centre 2 in past the tower edge
+    assert not bool(timestep.placed_ok)
+    assert float(timestep.reward) == 0.0
+    assert bool(timestep.done) and bool(fallen.done)
+    assert int(fallen.num_placed) == 1
+    np.testing.assert_array_equal(np.asarray(fallen.placed_position), np.asarray(first.placed_position))
+
+
+def test_physics_step_traces_once(physics_env):
+    _, step, first = physics_env
+    state = first
+    for x, y in [(3, 4), (0, 0)]:
+        state, _ = step(state, action(x, y))
+    _, timestep = step(first.replace(key=jax.random.PRNGKey(3)), action(3, 4))
+    assert bool(timestep.placed_ok)  # chex raises on a second trace
+
+
+def test_physics_stability_by_name_constructs():
+    env = Palletization(ENV, stability="physics")
+    assert isinstance(env.judge, PhysicsJudge)
+    assert env.judge.config == PhysicsConfig() and env.judge.env_config == ENV
