@@ -2,7 +2,8 @@
 
 States: rollouts of the random-feasible, DBL and HM planners (support judge) at several fill levels,
 each paired with its first buffered box in a random orientation. Cells: a sample of the cells MJX
-simulates, plus a few floor cells (which the labeller decides without simulating, `skip_floor`).
+simulates, plus a few it decides stable without simulating (floor cells and cells fully supported
+on solid boxes: `skip_floor`, `skip_solid`), to check those shortcuts against the reference.
 Every cell gets K noise draws; the C reference replays exactly the draws MJX used, and a second C run
 uses fresh draws (the noise floor). Reported:
   (a) MJX vs C on the same draws, per draw, on and off the knife edge (box centre on the support-hull
@@ -73,7 +74,8 @@ def main(argv=None) -> int:
     parser.add_argument("--fill-levels", type=int, nargs="+", default=[5, 15, 30])
     parser.add_argument("--buffer", type=int, default=3)
     parser.add_argument("--cells", type=int, default=12, help="simulated cells sampled per pair")
-    parser.add_argument("--floor-cells", type=int, default=2, help="floor cells sampled per pair")
+    parser.add_argument("--shortcut-cells", type=int, default=3,
+                        help="cells decided without simulating (floor, solid support) sampled per pair")
     parser.add_argument("--draws", type=int, default=16, help="K noise draws per cell")
     parser.add_argument("--workers", type=int, default=os.cpu_count())
     parser.add_argument("--max-free", type=int, default=physics.PhysicsConfig.max_free)
@@ -115,23 +117,24 @@ def main(argv=None) -> int:
     # Sample cells.
     rng = np.random.default_rng(args.seed)
     simulate = np.asarray(plan.simulate)
-    floor = np.asarray((plan.resting_height == 0) & (plan.decided > 0))
-    pair_list, cell_list, floor_flag = [], [], []
+    shortcut = np.asarray(plan.decided > 0)  # decided stable without simulating: floor or solid support
+    on_floor = np.asarray(plan.resting_height == 0)
+    pair_list, cell_list, shortcut_flag = [], [], []
     for p in range(num_pairs):
-        for mask, count, is_floor in ((simulate[p], args.cells, False), (floor[p], args.floor_cells, True)):
+        for mask, count, is_shortcut in ((simulate[p], args.cells, False), (shortcut[p], args.shortcut_cells, True)):
             xs, ys = np.nonzero(mask)
             pick = rng.choice(len(xs), size=min(count, len(xs)), replace=False) if len(xs) else []
             for i in pick:
                 pair_list.append(p)
                 cell_list.append(xs[i] * env_config.pallet_width + ys[i])
-                floor_flag.append(is_floor)
+                shortcut_flag.append(is_shortcut)
     pair = np.asarray(pair_list, np.int32)
     cell = np.asarray(cell_list, np.int32)
-    is_floor = np.asarray(floor_flag)
+    is_shortcut = np.asarray(shortcut_flag)
     x, y = cell // env_config.pallet_width, cell % env_config.pallet_width
-    print(f"{num_pairs} (state, box) pairs, {len(pair)} cells ({is_floor.sum()} floor), K={args.draws}", flush=True)
+    print(f"{num_pairs} (state, box) pairs, {len(pair)} cells ({is_shortcut.sum()} decided without simulating), K={args.draws}", flush=True)
 
-    # MJX on the simulated cells (floor cells too, to check the shortcut against MJX as well).
+    # MJX on every sampled cell (shortcut cells too, to check the shortcuts against MJX as well).
     run_key, fresh_key = jax.random.split(jax.random.fold_in(key, 7))
     start = time.perf_counter()
     mjx_stable = labeller.rollout_cells(run_key, states, dims, masses, pair, cell)  # (M, K)
@@ -161,12 +164,12 @@ def main(argv=None) -> int:
             target[pair == p] = stable
 
     knife = np.abs(slack[pair, x, y]) < 1e-4
-    sim = ~is_floor
+    sim = ~is_shortcut
     p_mjx, p_ref, p_fresh = mjx_stable.mean(1), ref_same.mean(1), ref_fresh.mean(1)
     report = {
         "device": device.device_kind, "jax": jax.__version__, "physics_config": dataclasses.asdict(config),
         "env_config": dataclasses.asdict(env_config), "pairs": num_pairs, "cells": int(len(pair)),
-        "floor_cells": int(is_floor.sum()), "draws": args.draws, "mjx_seconds": mjx_seconds,
+        "shortcut_cells_sampled": int(is_shortcut.sum()), "draws": args.draws, "mjx_seconds": mjx_seconds,
         "reference_seconds": reference_seconds, "reference_workers": args.workers,
         "knife_edge_fraction": float(knife[sim].mean()),
         "a_same_draws": {
@@ -179,17 +182,21 @@ def main(argv=None) -> int:
             "per_draw_agreement": float(np.mean(ref_fresh[sim] == ref_same[sim])),
             **probability_agreement(p_fresh[sim], p_ref[sim]),
         },
-        "floor_shortcut": {
-            "reference_stable_fraction": float(p_ref[is_floor].mean()) if is_floor.any() else None,
-            "mjx_stable_fraction": float(p_mjx[is_floor].mean()) if is_floor.any() else None,
+        "shortcut_cells": {
+            name: {"cells": int(rows.sum()),
+                   "reference_stable_fraction": float(p_ref[rows].mean()) if rows.any() else None,
+                   "reference_all_draws_stable": float(np.mean(ref_same[rows].all(1))) if rows.any() else None,
+                   "mjx_stable_fraction": float(p_mjx[rows].mean()) if rows.any() else None}
+            for name, rows in (("floor", is_shortcut & on_floor[pair, x, y]), ("solid", is_shortcut & ~on_floor[pair, x, y]))
         },
         "d_masks": {},
         "by_source": {},
     }
-    # (d): all sampled cells (floor cells are labelled 1 by the shortcut; the reference judges them too).
+    # (d): all sampled cells; 'labeller' is what Labeller.label returns (shortcut cells 1).
     truth_denoised = p_ref >= 0.5
     truth_single = ref_same[:, 0]
     for name, predicted in (("support_rule", support[pair, x, y]), ("com_rule", com[pair, x, y]),
+                            ("labeller_denoised", np.where(is_shortcut, True, p_mjx >= 0.5)),
                             ("mjx_denoised", p_mjx >= 0.5), ("mjx_single_draw", mjx_stable[:, 0]),
                             ("reference_fresh_single_draw", ref_fresh[:, 0])):
         report["d_masks"][name] = {"vs_denoised": classification(predicted, truth_denoised),
@@ -216,7 +223,8 @@ def main(argv=None) -> int:
         d = scores["vs_denoised"]
         print(f"(d) {name:28s} IoU {d['iou']:.3f} precision {d['precision']:.3f} recall {d['recall']:.3f} "
               f"false-stable {d['false_stable_rate']:.3f}")
-    print(f"floor shortcut: reference stable on {report['floor_shortcut']['reference_stable_fraction']}")
+    for name, shortcut_report in report["shortcut_cells"].items():
+        print(f"shortcut {name}: {shortcut_report}")
     if args.out:
         atomic_write_json(args.out, report)
     return 0

@@ -139,6 +139,22 @@ def resting_height(heightmap: jax.Array, dims: jax.Array, config: EnvConfig) -> 
     return resting
 
 
+def footprint_min(heightmap: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
+    """(L, W) int32: min height under the footprint of oriented dims (3,); equals the resting
+    height exactly where the whole base is supported."""
+    size_x, size_y = config.pallet_length, config.pallet_width
+    k = config.max_footprint
+    padded = _pad(heightmap, config)
+    big = jnp.iinfo(jnp.int32).max
+    row_min = jnp.full((size_x + k - 1, size_y), big, jnp.int32)
+    for j in range(k):
+        row_min = jnp.where(j < dims[1], jnp.minimum(row_min, padded[:, j : j + size_y]), row_min)
+    lowest = jnp.full((size_x, size_y), big, jnp.int32)
+    for i in range(k):
+        lowest = jnp.where(i < dims[0], jnp.minimum(lowest, row_min[i : i + size_x]), lowest)
+    return lowest
+
+
 def footprint_sum(heightmap: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
     """(L, W) int32: sum of heights under the footprint of oriented dims (3,), for every corner cell."""
     size_x, size_y = config.pallet_length, config.pallet_width

@@ -52,6 +52,7 @@ class PhysicsConfig:
     move_threshold: float = 0.5  # in; a box that moved farther is unstable
     turn_threshold: float = 5.0  # deg; a box that turned farther is unstable
     skip_floor: bool = True  # label floor placements stable without simulating them
+    skip_solid: bool = True  # label placements fully supported on solid boxes stable without simulating
     num_draws: int = 1  # K noise draws per cell (1 = the paper's single draw)
     hard_threshold: float = 0.5  # hard label = probability >= this
     max_rollouts_per_call: int = 8192  # chunk size of one batched MJX call
@@ -70,7 +71,7 @@ class PhysicsConfig:
             "move_threshold": (0.0, 25.0),
             "turn_threshold": (0.0, 180.0),
             "num_draws": (1, 1024),
-            "hard_threshold": (0.0, 1.0),
+            "hard_threshold": (1e-6, 1.0),
             "max_rollouts_per_call": (1, 10_000_000),
         }
         for name, (low, high) in checks.items():
@@ -396,14 +397,53 @@ class CellPlan(NamedTuple):
     resting_height: jax.Array  # (L, W) int32
 
 
+def solid_boxes(state: EnvState, config: EnvConfig) -> jax.Array:
+    """(B,) bool: placed boxes whose whole base rests on the floor or on solid boxes, recursively.
+
+    Uses the nominal grid poses: a solid box has no overhang anywhere below it.
+    """
+    lo, hi = state.placed_corner, state.placed_corner + state.placed_dims
+    valid = jnp.arange(config.num_boxes) < state.num_placed
+    overlap = jnp.maximum(
+        0, jnp.minimum(hi[:, None, :2], hi[None, :, :2]) - jnp.maximum(lo[:, None, :2], lo[None, :, :2])
+    )
+    area = overlap[..., 0] * overlap[..., 1]  # (B, B) base of i over top of j
+    carries = valid[:, None] & valid[None, :] & (hi[None, :, 2] == lo[:, None, 2]) & (area > 0)
+    base_area = state.placed_dims[:, 0] * state.placed_dims[:, 1]
+    full_base = jnp.sum(jnp.where(carries, area, 0), axis=1) == base_area
+    on_floor = lo[:, 2] == 0
+    depth = config.height_limit // max(1, min(min(size) for size in config.box_sizes)) + 1
+    solid = valid & on_floor
+    for _ in range(depth):
+        carriers_solid = jnp.all(~carries | solid[None, :], axis=1)
+        solid = valid & (on_floor | (full_base & carriers_solid))
+    return solid
+
+
 def plan_cells(state: EnvState, dims: jax.Array, env_config: EnvConfig, config: PhysicsConfig) -> CellPlan:
-    """Cells off the pallet or over the height limit are 0; floor cells 1 when `skip_floor`."""
+    """Cells off the pallet or over the height limit are 0 without simulating; with `skip_floor`,
+    cells on the floor are 1, and with `skip_solid`, cells whose footprint is all at one height on
+    solid boxes (`solid_boxes`) are 1: no box under them can tip or slide."""
     resting = geometry.resting_height(state.heightmap, dims, env_config)
     feasible = geometry.geometric_feasible(resting, dims, env_config)
-    floor = (resting == 0) if config.skip_floor else jnp.zeros_like(feasible)
+    decided_stable = (resting == 0) if config.skip_floor else jnp.zeros_like(feasible)
+    if config.skip_solid:
+        fully_supported = geometry.footprint_min(state.heightmap, dims, env_config) == resting
+        solid = solid_boxes(state, env_config)
+        lo, hi = state.placed_corner, state.placed_corner + state.placed_dims
+        cells_x = jnp.arange(env_config.pallet_length)[None, :, None]
+        cells_y = jnp.arange(env_config.pallet_width)[None, None, :]
+        touches = (  # (B, L, W): box j's top carries a footprint with its corner on the cell
+            (cells_x < hi[:, 0, None, None]) & (cells_x + dims[0] > lo[:, 0, None, None])
+            & (cells_y < hi[:, 1, None, None]) & (cells_y + dims[1] > lo[:, 1, None, None])
+            & (hi[:, 2, None, None] == resting[None])
+            & (jnp.arange(env_config.num_boxes) < state.num_placed)[:, None, None]
+        )  # fmt: skip
+        on_solid = ~jnp.any(touches & ~solid[:, None, None], axis=0)
+        decided_stable = decided_stable | (fully_supported & on_solid & (resting > 0))
     return CellPlan(
-        simulate=feasible & ~floor,
-        decided=jnp.where(feasible & floor, 1.0, 0.0).astype(jnp.float32),
+        simulate=feasible & ~decided_stable,
+        decided=jnp.where(feasible & decided_stable, 1.0, 0.0).astype(jnp.float32),
         resting_height=resting,
     )
 
@@ -471,8 +511,9 @@ class Labeller:
         self._cells_sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec("cells"))
         self._replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
         self._plan = jax.jit(jax.vmap(lambda s, d: plan_cells(s, d, env_config, config)))
+        # PhysicsParams is an argument, not a constant: new noise scales reuse the compiled rollouts.
         self._rollouts = jax.jit(
-            lambda key, states, dims, masses, pair, cell: _cell_rollouts(
+            lambda key, states, dims, masses, pair, cell, params: _cell_rollouts(
                 key, states, dims, masses, pair, cell, env_config, config, params
             )
         )
@@ -509,8 +550,9 @@ class Labeller:
         num_cells = len(pair)
         num_devices = self.mesh.size
         chunk = max(1, self.config.max_rollouts_per_call // self.config.num_draws)
-        key, states, dims, masses = jax.tree.map(
-            lambda leaf: self._put_any(leaf, self._replicated), (key, states, dims, masses)
+        key, states, dims, masses, params = jax.tree.map(
+            lambda leaf: self._put_any(leaf, self._replicated),
+            (key, states, dims, masses, jax.tree.map(jnp.float32, self.params)),
         )
         results = [np.zeros((0, self.config.num_draws), bool)]
         for begin in range(0, num_cells, chunk):
@@ -524,6 +566,7 @@ class Labeller:
             stable = self._rollouts(
                 key, states, dims, masses,
                 self._put(pair_chunk, self._cells_sharding), self._put(cell_chunk, self._cells_sharding),
+                params,
             )
             results.append(_gather(stable)[:size])
         return np.concatenate(results)

@@ -2,9 +2,10 @@
 
 Scenes are built by placing boxes with the environment and a judge that accepts everything, on a
 16 x 16 x 18 in pallet with two box sizes: a 6x6x6 cube (size 0, the "tower") and a 10x8x6 brick
-(size 1), both in orientation 0 (dims along x, y, z as listed). Box centres are then integers, and
-the support edges are cell edges, so a centre is either on the edge of its support (the knife edge,
-decided by the noise) or at least 1 in from it.
+(size 1), both in orientation 0 (dims along x, y, z as listed). Box centres are then integers and
+support edges lie on cell edges, so a centre is on an axis-aligned edge of its support (the knife
+edge, decided by the noise) or at least 1 in from it; cells within 0.5 in of the support hull's
+boundary are excluded wherever labels are compared.
 
 MJX on the CPU is slow to compile (tens of seconds per distinct program), so every MJX program here
 is built once per module: the labeller (0.4 s settle, K = 2 draws), a cell-level rollout function at
@@ -32,7 +33,8 @@ from palletjax.types import EnvConfig
 
 jax.config.update("jax_cpu_enable_async_dispatch", False)
 
-pytestmark = pytest.mark.timeout(300)
+# The thread method: a deadlocked XLA call never returns to Python, where a signal handler would run.
+pytestmark = pytest.mark.timeout(300, method="thread")
 
 CUBE, BRICK = 0, 1  # size indices
 CUBE_DIMS = np.array([6, 6, 6])
@@ -45,8 +47,8 @@ ENV = EnvConfig(
     box_counts=(4, 4),
     buffer_size=1,
 )
-# Small local scenes; floor cells simulated too, so every fully feasible grid has 7 x 9 = 63 brick
-# cells: with K = 2 and 64 rollouts a call, always chunks of 32 cells (one compiled shape).
+# Small local scenes, floor cells simulated too: a brick grid has at most 7 x 9 = 63 cells to
+# simulate, so with K = 2 and 64 rollouts a call every chunk is 32 cells (one compiled shape).
 CONFIG = PhysicsConfig(
     max_free=3, max_static=2, settle_time=0.4, num_draws=2, skip_floor=False, max_rollouts_per_call=64
 )
@@ -148,8 +150,10 @@ def feasible_cells(dims) -> np.ndarray:
 
 
 def zero_noise(num_cells: int, num_draws: int = CONFIG.num_draws) -> Noise:
-    zeros = np.zeros((num_cells, num_draws))
-    return Noise(zeros, zeros, zeros)
+    """(M, K) draws with the noise switched off."""
+    noise = Noise(*(np.asarray(part) for part in physics.draw_noise(KEY, QUIET, (num_cells, num_draws))))
+    assert not any(np.any(part) for part in noise)
+    return noise
 
 
 def labeller_noise(key, pair: int, cells, params=NOISY) -> Noise:
@@ -240,6 +244,23 @@ def tower_labels(labeller, tower):
     return label_one(labeller, KEY, tower)
 
 
+# -- the model cache -------------------------------------------------------------------------------
+
+
+def test_scene_model_built_under_a_trace_serves_later_traces():
+    # A layout first met inside jit (the labeller, the physics judge) must not cache tracers.
+    config = dataclasses.replace(CONFIG, settle_time=0.05)  # a layout no other test builds
+    physics.scene_model.cache_clear()
+
+    def total_mass(x):
+        return physics.scene_model(2, 1, config)[1].body_mass.sum() + x
+
+    jax.make_jaxpr(total_mass)(1.0)
+    _, model = physics.scene_model(2, 1, config)
+    assert not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(model))
+    assert float(jax.jit(total_mass)(jnp.ones(2))[0]) == pytest.approx(3.0)  # world 0 + two 1 kg boxes + 1
+
+
 # -- hand scenes: MJX and C agree, the support rule does not ---------------------------------------
 
 
@@ -307,19 +328,18 @@ def test_heavy_box_on_the_overhang_of_a_balanced_light_box_topples_it():
 # -- labels ----------------------------------------------------------------------------------------
 
 
-def test_labels_match_the_c_reference_under_the_same_draws(labeller, tower_labels):
-    scenes = [tower_scene(), bridge_scene(), step_scene()]
-    labels = labeller.label(KEY, stack(scenes), jnp.asarray([BRICK_DIMS] * 3), jnp.asarray([BRICK_MASS] * 3))
-    # Draws depend on (key, pair, cell) only: the tower, pair 0 here, is labelled as on its own.
-    np.testing.assert_array_equal(np.asarray(labels.probability[0]), np.asarray(tower_labels.probability[0]))
+def test_labels_match_the_c_reference_under_the_same_draws(labeller, tower, tower_labels):
+    # One pair a call: a batch of another size would compile the labeller again (tens of seconds).
+    scenes = {"tower": tower, "bridge": bridge_scene(), "step": step_scene()}
     compared, on_edge = 0, 0
-    for pair, scene in enumerate(scenes):
-        cells = np.argwhere(np.asarray(labels.simulated[pair]))
-        reference = c_stable(scene, BRICK_DIMS, BRICK_MASS, cells, labeller_noise(KEY, pair, cells), CONFIG)
-        in_mjx = np.asarray(labels.probability[pair])[cells[:, 0], cells[:, 1]]
+    for name, scene in scenes.items():
+        labels = tower_labels if name == "tower" else label_one(labeller, KEY, scene)
+        cells = np.argwhere(np.asarray(labels.simulated[0]))
+        reference = c_stable(scene, BRICK_DIMS, BRICK_MASS, cells, labeller_noise(KEY, 0, cells), CONFIG)
+        in_mjx = np.asarray(labels.probability[0])[cells[:, 0], cells[:, 1]]
         clear = ~knife_edge(scene.heightmap, BRICK_DIMS, cells)
         mismatch = cells[clear & (in_mjx != reference.mean(axis=1))]
-        assert len(mismatch) == 0, f"scene {pair}: MJX and C disagree off the knife edge at {mismatch.tolist()}"
+        assert len(mismatch) == 0, f"{name}: MJX and C disagree off the knife edge at {mismatch.tolist()}"
         compared += clear.sum()
         on_edge += (~clear).sum()
         assert 0 < reference[clear].mean() < 1, "each scene needs stable and unstable cells off the edge"
