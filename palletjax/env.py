@@ -298,13 +298,16 @@ class AutoReset:
     def reset(self, key: jax.Array, params: EnvParams | None = None) -> tuple[EnvState, TimeStep]:
         return self.env.reset(key, params)
 
-    def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, TimeStep]:
+    def step(
+        self, state: EnvState, action: jax.Array, params: EnvParams | None = None
+    ) -> tuple[EnvState, TimeStep]:
+        """`env.step`, restarting a finished episode with `params` (the env's own if None)."""
         env = self.env
         next_state, reward, placed_ok = env.transition(state, action)
         done = next_state.done | ~env.any_placement_left(next_state)
         finished = next_state.replace(done=done)
         reset_key, key = jax.random.split(next_state.key)
-        fresh = env.initial_state(reset_key)
+        fresh = env.initial_state(reset_key, params)
         next_state = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, finished.replace(key=key))
         observation = env.observe(next_state)
         timestep = TimeStep(

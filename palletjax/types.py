@@ -86,7 +86,7 @@ class EnvConfig:
                 raise ValueError(f"EnvConfig.box_counts[{index}] must be an integer >= 0, got {count!r}")
         if self.num_boxes < 1:
             raise ValueError("EnvConfig.box_counts must sum to at least 1 box")
-        if not isinstance(self.buffer_size, (int, np.integer)) or not (
+        if not isinstance(self.buffer_size, (int, np.integer)) or isinstance(self.buffer_size, bool) or not (
             1 <= self.buffer_size <= min(MAX_BUFFER_SIZE, self.num_boxes)
         ):
             raise ValueError(

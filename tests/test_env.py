@@ -550,7 +550,11 @@ _ROLLOUTS = {"geometric": _GEOMETRIC_ROLLOUT, "support": _SUPPORT_ROLLOUT}
 _seeds = st.integers(0, 2**31 - 1)
 _choices = st.lists(st.integers(0, 2**31 - 1), min_size=SMALL_CONFIG.num_boxes, max_size=SMALL_CONFIG.num_boxes)
 _property_settings = settings(
-    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True
+    max_examples=25,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+    derandomize=True,  # the same 25 examples on every run: CI failures reproduce
+    database=None,
 )
 
 
@@ -619,7 +623,10 @@ def test_masked_actions_stay_inside_the_pallet_and_under_the_height_limit(mask_n
 @pytest.mark.parametrize(
     "overrides, field",
     [
-        (dict(box_sizes=((30, 2, 2),), box_counts=(1,)), r"EnvConfig\.box_sizes\[0\]=\(30, 2, 2\) fits the 25x25x25 pallet in no orientation"),
+        (
+            dict(box_sizes=((30, 2, 2),), box_counts=(1,)),
+            r"EnvConfig\.box_sizes\[0\]=\(30, 2, 2\) fits the 25x25x25 pallet in no orientation",
+        ),
         (dict(box_sizes=((4, 4, 4), (26, 26, 1)), box_counts=(1, 1)), r"EnvConfig\.box_sizes\[1\]"),
         (dict(box_sizes=((0, 4, 4),), box_counts=(1,)), r"EnvConfig\.box_sizes\[0\] dims must be positive integers"),
         (dict(box_sizes=((-1, 4, 4),), box_counts=(1,)), r"EnvConfig\.box_sizes\[0\] dims must be positive integers"),
@@ -630,6 +637,7 @@ def test_masked_actions_stay_inside_the_pallet_and_under_the_height_limit(mask_n
         (dict(buffer_size=0), r"EnvConfig\.buffer_size must be in 1\.\.5"),
         (dict(buffer_size=6), r"EnvConfig\.buffer_size must be in 1\.\.5"),
         (dict(buffer_size=2.0), r"EnvConfig\.buffer_size"),
+        (dict(buffer_size=True), r"EnvConfig\.buffer_size"),
         (dict(buffer_size=3, box_counts=(1, 1, 0, 0, 0)), r"EnvConfig\.buffer_size must be in 1\.\.2 .*box count 2"),
         (dict(box_counts=(16, 16, 16, 16)), r"EnvConfig\.box_counts has 4 entries but box_sizes has 5"),
         (dict(box_counts=(16, -1, 16, 16, 16)), r"EnvConfig\.box_counts\[1\] must be an integer >= 0"),
