@@ -25,11 +25,10 @@ import numpy as np
 
 from palletjax import physics
 from palletjax.env import Palletization
-from palletjax.geometry import oriented_dims
 from palletjax.heuristics import make_planner
 from palletjax.io import atomic_write_json
-from palletjax.rollout import states_at_fill_levels
-from palletjax.types import EnvConfig, box_size_table
+from palletjax.rollout import first_buffer_box, states_at_fill_levels
+from palletjax.types import EnvConfig
 
 
 def pairs_for_level(env, states, fills, level, num_pairs, key):
@@ -39,12 +38,8 @@ def pairs_for_level(env, states, fills, level, num_pairs, key):
         return None
     index = np.resize(index, num_pairs)  # repeat states if fewer than asked (reported)
     chosen = jax.tree.map(lambda leaf: jnp.asarray(leaf[index]), states)
-    queue_index = np.asarray(chosen.buffer_index)[:, 0]
-    sizes = np.asarray(chosen.queue_sizes)[np.arange(num_pairs), queue_index]
-    orientation = jax.random.randint(key, (num_pairs,), 0, 6)
-    dims = oriented_dims(box_size_table(env.config)[sizes], orientation)
-    masses = np.asarray(chosen.queue_masses)[np.arange(num_pairs), queue_index]
-    return chosen, dims, jnp.asarray(masses), len(set(index.tolist()))
+    dims, masses = first_buffer_box(key, chosen, env.config)
+    return chosen, dims, masses, len(set(index.tolist()))
 
 
 def _reference_task(task):

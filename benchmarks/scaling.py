@@ -16,16 +16,14 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from palletjax import physics
 from palletjax.env import Palletization
-from palletjax.geometry import oriented_dims
 from palletjax.heuristics import make_planner
 from palletjax.io import atomic_write_json
-from palletjax.rollout import states_at_fill_levels
-from palletjax.types import EnvConfig, box_size_table
+from palletjax.rollout import first_buffer_box, states_at_fill_levels
+from palletjax.types import EnvConfig
 
 
 def main(argv=None) -> int:
@@ -53,10 +51,7 @@ def main(argv=None) -> int:
     num_pairs = len(fills)
     if num_pairs == 0:
         raise SystemExit(f"no DBL episode reached {args.fill} boxes")
-    queue_index = np.asarray(states.buffer_index)[:, 0]
-    sizes = np.asarray(states.queue_sizes)[np.arange(num_pairs), queue_index]
-    dims = oriented_dims(box_size_table(env_config)[sizes], jax.random.randint(key, (num_pairs,), 0, 6))
-    masses = jnp.asarray(np.asarray(states.queue_masses)[np.arange(num_pairs), queue_index])
+    dims, masses = first_buffer_box(key, states, env_config)
     device = jax.devices()[0]
     rows = []
     for n in counts:

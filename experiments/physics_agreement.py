@@ -32,11 +32,10 @@ import numpy as np
 
 from palletjax import geometry, physics
 from palletjax.env import Palletization
-from palletjax.geometry import oriented_dims
 from palletjax.heuristics import make_planner
 from palletjax.io import atomic_write_json
-from palletjax.rollout import states_at_fill_levels
-from palletjax.types import EnvConfig, box_size_table
+from palletjax.rollout import first_buffer_box, states_at_fill_levels
+from palletjax.types import EnvConfig
 
 
 def _reference_task(task):
@@ -102,11 +101,7 @@ def main(argv=None) -> int:
         sources += [(name, int(f)) for f in fills]
     states = jax.tree.map(lambda *leaves: jnp.concatenate(leaves), *collected)
     num_pairs = len(sources)
-    queue_index = np.asarray(states.buffer_index)[:, 0]
-    sizes = np.asarray(states.queue_sizes)[np.arange(num_pairs), queue_index]
-    orientation = jax.random.randint(jax.random.fold_in(key, 99), (num_pairs,), 0, 6)
-    dims = oriented_dims(box_size_table(env_config)[sizes], orientation)
-    masses = jnp.asarray(np.asarray(states.queue_masses)[np.arange(num_pairs), queue_index])
+    dims, masses = first_buffer_box(jax.random.fold_in(key, 99), states, env_config)
     labeller = physics.Labeller(env_config, config, params)
     plan = labeller.plan(states, dims)
     features = jax.jit(jax.vmap(lambda h, d: geometry.placement_features(h, d, env_config)))(states.heightmap, dims)

@@ -6,10 +6,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from palletjax.env import Palletization
+from palletjax.geometry import oriented_dims
 from palletjax.heuristics import Planner
-from palletjax.types import EnvState
+from palletjax.types import EnvConfig, EnvState, box_size_table
 
 
 class EpisodeResult(NamedTuple):
@@ -70,14 +72,12 @@ def make_visited_states(env: Palletization, planner: Planner, num_steps: int | N
 
 
 def states_at_fill_levels(env: Palletization, planner: Planner, key: jax.Array, num_episodes: int,
-                          fill_levels: tuple[int, ...]) -> tuple[EnvState, "np.ndarray"]:
+                          fill_levels: tuple[int, ...]) -> tuple[EnvState, np.ndarray]:
     """Host helper: for each episode and each fill level n, the live state with n boxes placed.
 
     Returns (states (M, ...), fill (M,) int numpy). Episodes that ended before
     reaching a level contribute nothing at it.
     """
-    import numpy as np
-
     states = make_visited_states(env, planner, max(fill_levels) + 1)(jax.random.split(key, num_episodes))
     placed = np.asarray(states.num_placed)  # (E, T)
     done = np.asarray(states.done)
@@ -92,3 +92,17 @@ def states_at_fill_levels(env: Palletization, planner: Planner, key: jax.Array, 
     step_index = np.array([p[1] for p in picks], np.int64)
     chosen = jax.tree.map(lambda leaf: leaf[episode_index, step_index], states)
     return chosen, np.asarray(fills)
+
+
+def first_buffer_box(key: jax.Array, states: EnvState, config: EnvConfig) -> tuple[jax.Array, jax.Array]:
+    """For batched states (P, ...): the box in buffer slot 0 of each, in a uniformly random orientation.
+
+    Returns (dims (P, 3) int32 oriented inches, masses (P,) float32 kg): the (state, box) pairs that
+    the labelling benchmarks and experiments label.
+    """
+    rows = jnp.arange(states.buffer_index.shape[0])
+    queue_index = states.buffer_index[:, 0]
+    sizes = states.queue_sizes[rows, queue_index]
+    orientation = jax.random.randint(key, (len(rows),), 0, 6)
+    dims = oriented_dims(box_size_table(config)[sizes], orientation)
+    return dims, states.queue_masses[rows, queue_index]
