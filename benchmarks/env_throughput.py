@@ -1,6 +1,7 @@
 """Environment steps per second under jit + vmap: palletjax against Jumanji's BinPack.
 
-palletjax runs `AutoReset(Palletization(config))` with the paper's defaults (buffer 3 unless
+palletjax runs `AutoReset(Palletization(config, with_com_mask=False))` (the CoM mask with
+--with-com-mask) with the paper's defaults (buffer 3 unless
 --buffer says otherwise); every step computes the full observation, the support-rule mask included,
 and the actions are the "random" planner's (uniform over the support mask). The peer is Jumanji's
 BinPack under its AutoResetWrapper, with actions uniform over its action mask. Both run `--steps`
@@ -68,9 +69,9 @@ class Measurement:
 # -- the two environments ------------------------------------------------------------------------
 
 
-def make_palletjax(config: EnvConfig, num_steps: int) -> tuple[Callable, Rollout]:
+def make_palletjax(config: EnvConfig, num_steps: int, with_com_mask: bool = False) -> tuple[Callable, Rollout]:
     """-> (reset(keys (E, 2)) -> (state, observation), rollout) for AutoReset(Palletization)."""
-    env = AutoReset(Palletization(config))
+    env = AutoReset(Palletization(config, with_com_mask=with_com_mask))
     planner = make_planner("random", config)  # uniform over observation.support_mask
 
     def reset(keys):
@@ -198,6 +199,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--binpack-id", default=BINPACK_ID, help="Jumanji env id of the peer")
     parser.add_argument("--skip-binpack", action="store_true", help="measure palletjax only")
+    parser.add_argument("--with-com-mask", action="store_true",
+                        help="also compute the centre-of-mass mask every step (off: the paper's masks only)")
     parser.add_argument("--out", default=None, help="JSON path (default benchmarks/results/env_throughput_<device>.json)")
     args = parser.parse_args(argv)
     for name in ("steps", "repeats"):
@@ -236,10 +239,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if binpack_status != "ok":
         print(f"BinPack {binpack_status}")
 
-    palletjax_reset, palletjax_rollout = make_palletjax(config, args.steps)
+    palletjax_reset, palletjax_rollout = make_palletjax(config, args.steps, args.with_com_mask)
     if binpack_env is not None:
         binpack_reset, binpack_rollout = make_binpack(binpack_env, args.steps)
 
+    load_at_start = os.getloadavg()  # on a shared CPU host, a load above the core count means contention
     rows = []
     for batch in args.batch_sizes:
         row: dict[str, Any] = {"batch_size": batch}
@@ -271,6 +275,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "jaxlib_version": jaxlib.__version__,
         "python_version": platform.python_version(),
         "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "load_average_1_5_15min": {"start": load_at_start, "end": os.getloadavg()},
         "palletjax_config": {
             **dataclasses.asdict(config),
             "num_boxes": config.num_boxes,
@@ -279,6 +285,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "termination_mask": "geometric",
             "planner": "random over support_mask",
             "wrapper": "palletjax.env.AutoReset",
+            "with_com_mask": args.with_com_mask,
         },
         "binpack": {
             "status": binpack_status,

@@ -106,6 +106,7 @@ class Palletization:
         params: EnvParams = EnvParams(),
         stability: str | StabilityJudge = "support",
         termination_mask: TerminationMask = "geometric",
+        with_com_mask: bool = True,
     ):
         """Args:
         config: static sizes; validated on construction.
@@ -114,6 +115,8 @@ class Palletization:
           such as `physics.PhysicsJudge(config, physics_config)`.
         termination_mask: the mask under which "no placement left" ends an episode: one of
           "geometric", "support", "com", or a function Observation -> (N, 6, L, W) bool.
+        with_com_mask: put the centre-of-mass mask in observations (about 40 % of a step's cost);
+          when False, `Observation.com_mask` is None.
         """
         config.validate()
         params.validate()
@@ -136,7 +139,10 @@ class Palletization:
         self.config = config
         self.params = params
         self.judge = stability
+        if not with_com_mask and (termination_mask == "com" or stability is com_judge):
+            raise ValueError("with_com_mask=False, but stability or termination_mask asks for the com rule")
         self.termination_mask = termination_mask
+        self.with_com_mask = with_com_mask
 
     # -- episode start -------------------------------------------------------------------------
 
@@ -183,7 +189,9 @@ class Palletization:
     def observe(self, state: EnvState) -> Observation:
         """Heightmap, buffer and the three analytic masks of a state."""
         buffer_dims = self.buffer_dims(state)
-        masks = geometry.buffer_masks(state.heightmap, buffer_dims, state.buffer_valid, self.config)
+        masks = geometry.buffer_masks(
+            state.heightmap, buffer_dims, state.buffer_valid, self.config, self.with_com_mask
+        )
         return Observation(
             heightmap=state.heightmap,
             buffer_dims=buffer_dims,
@@ -222,7 +230,9 @@ class Palletization:
         queue_index = state.buffer_index[slot]
         size_index = state.queue_sizes[queue_index]
         dims = geometry.oriented_dims(box_size_table(config)[size_index], orientation)
-        features = geometry.placement_features(state.heightmap, dims, config)
+        # The hull test only where a judge may read it (the com judge, or one of the user's own).
+        needs_com = self.judge is not support_judge
+        features = geometry.placement_features(state.heightmap, dims, config, with_com=needs_com)
         resting = features.resting_height[x, y]
         feasible = in_range & state.buffer_valid[slot] & features.geometric[x, y] & ~state.done
         placement = Placement(slot, orientation, jnp.stack([x, y, resting]), dims)

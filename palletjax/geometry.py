@@ -33,8 +33,8 @@ class PlacementFeatures(NamedTuple):
     support_count: jax.Array  # int32, footprint cells whose height equals the resting height
     corner_count: jax.Array  # int32, 0..4 bottom corners supported
     footprint_sum: jax.Array  # int32, sum of heights under the footprint (inch * cells)
-    com_inside: jax.Array  # bool, box centre strictly inside the support hull by the margin
-    com_slack: jax.Array  # float32, inches: distance of the centre inside the hull (< 0 outside, 0 on its edge)
+    com_inside: jax.Array | None  # bool, box centre strictly inside the support hull by the margin
+    com_slack: jax.Array | None  # float32, inches: distance of the centre inside the hull (< 0 outside, 0 on its edge)
     geometric: jax.Array  # bool, inside the pallet and under the height limit
 
 
@@ -49,13 +49,17 @@ def all_orientations(dims: jax.Array) -> jax.Array:
     return dims[..., orientation_table()]
 
 
-def placement_features(heightmap: jax.Array, dims: jax.Array, config: EnvConfig) -> PlacementFeatures:
+def placement_features(
+    heightmap: jax.Array, dims: jax.Array, config: EnvConfig, with_com: bool = True
+) -> PlacementFeatures:
     """Facts about placing a box of oriented `dims` (3,) int32 with its corner on every cell.
 
     Args:
       heightmap: (L, W) int32, inches.
       dims: (3,) int32 oriented (l, w, h), inches; traced.
       config: static sizes (L, W, H, K, com_margin).
+      with_com: compute the centre-of-mass hull test (about 40 % of the cost); if False,
+        `com_inside` and `com_slack` are None.
     Returns:
       PlacementFeatures of (L, W) arrays; values where the box leaves the pallet are meaningless
       and masked out by `geometric`.
@@ -82,8 +86,9 @@ def placement_features(heightmap: jax.Array, dims: jax.Array, config: EnvConfig)
             heights = view(i, j)
             supported = inside & (heights == resting)
             support_count += supported.astype(jnp.int32)
-            first = jnp.where(supported, jnp.minimum(first, j), first)
-            last = jnp.where(supported, j, last)
+            if with_com:
+                first = jnp.where(supported, jnp.minimum(first, j), first)
+                last = jnp.where(supported, j, last)
         row_first.append(first)
         row_last.append(last)
 
@@ -99,8 +104,8 @@ def placement_features(heightmap: jax.Array, dims: jax.Array, config: EnvConfig)
     # must exceed the margin.
     centre_x = length.astype(jnp.float32) / 2.0
     centre_y = width.astype(jnp.float32) / 2.0
-    com_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
-    for a, b in HULL_DIRECTIONS:
+    com_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32) if with_com else None
+    for a, b in HULL_DIRECTIONS if with_com else ():
         reach = jnp.full((size_x, size_y), -jnp.inf, jnp.float32)
         for i in range(k):
             has_support = row_last[i] >= 0
@@ -109,7 +114,7 @@ def placement_features(heightmap: jax.Array, dims: jax.Array, config: EnvConfig)
             reach = jnp.where(has_support, jnp.maximum(reach, value), reach)
         slack = reach + 0.5 * (abs(a) + abs(b)) - (a * centre_x + b * centre_y)
         com_slack = jnp.minimum(com_slack, slack / float(np.hypot(a, b)))
-    com_inside = com_slack > config.com_margin + 1e-6
+    com_inside = com_slack > config.com_margin + 1e-6 if with_com else None
 
     geometric = geometric_feasible(resting, dims, config)
     summed = footprint_sum(heightmap, dims, config)
@@ -213,18 +218,18 @@ class BufferMasks(NamedTuple):
 
     geometric: jax.Array  # bool
     support: jax.Array  # bool
-    com: jax.Array  # bool
+    com: jax.Array | None  # bool; None unless asked for
     resting_height: jax.Array  # int32, inches
     footprint_sum: jax.Array  # int32
 
 
 def buffer_masks(
-    heightmap: jax.Array, buffer_dims: jax.Array, buffer_valid: jax.Array, config: EnvConfig
+    heightmap: jax.Array, buffer_dims: jax.Array, buffer_valid: jax.Array, config: EnvConfig, with_com: bool = True
 ) -> BufferMasks:
     """All masks for the buffer: heightmap (L, W), buffer_dims (N, 3), buffer_valid (N,)."""
     oriented = all_orientations(buffer_dims)  # (N, 6, 3)
     flat = oriented.reshape(-1, 3)
-    features = jax.vmap(lambda d: placement_features(heightmap, d, config))(flat)
+    features = jax.vmap(lambda d: placement_features(heightmap, d, config, with_com))(flat)
     support = jax.vmap(support_rule)(features, flat)
     shape = (config.buffer_size, 6, config.pallet_length, config.pallet_width)
     valid = buffer_valid[:, None, None, None]
@@ -232,7 +237,7 @@ def buffer_masks(
     return BufferMasks(
         geometric=geometric,
         support=support.reshape(shape) & valid,
-        com=(features.com_inside & features.geometric).reshape(shape) & valid,
+        com=(features.com_inside & features.geometric).reshape(shape) & valid if with_com else None,
         resting_height=features.resting_height.reshape(shape),
         footprint_sum=features.footprint_sum.reshape(shape),
     )

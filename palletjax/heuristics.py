@@ -77,9 +77,12 @@ def make_planner(name: str, config: EnvConfig, mask: str = "support") -> Planner
 
     def random(key: jax.Array, observation: Observation) -> jax.Array:
         # Uniform over the mask; over the geometric mask if it is empty; over everything if both are.
+        # One draw: the r-th allowed action, found by a cumulative count (not a draw per action).
         allowed = getattr(observation, field).reshape(-1)
         fallback = observation.geometric_mask.reshape(-1)
         choice = jnp.where(jnp.any(allowed), allowed, jnp.where(jnp.any(fallback), fallback, True))
-        return jax.random.categorical(key, jnp.where(choice, 0.0, -jnp.inf)).astype(jnp.int32)
+        count = jnp.cumsum(choice.astype(jnp.int32))
+        rank = jax.random.randint(key, (), 0, count[-1])
+        return jnp.argmax(count > rank).astype(jnp.int32)
 
     return {"dbl": dbl, "hm": hm, "random": random}[name]

@@ -18,6 +18,9 @@ def atomic_write_bytes(path: str, data: bytes) -> None:
             file.write(data)
             file.flush()
             os.fsync(file.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(temporary, 0o666 & ~umask)  # mkstemp makes 0600; give the usual mode of a new file
         os.replace(temporary, path)
     except BaseException:
         if os.path.exists(temporary):

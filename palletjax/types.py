@@ -173,7 +173,8 @@ class Observation:
     buffer_valid: jax.Array  # (N,) bool
     geometric_mask: jax.Array  # (N, 6, L, W) bool: inside the pallet, under the height limit, slot full
     support_mask: jax.Array  # (N, 6, L, W) bool: geometric and the paper's 60/80/95 % support rule
-    com_mask: jax.Array  # (N, 6, L, W) bool: geometric and centre of mass inside the support hull
+    com_mask: jax.Array | None  # (N, 6, L, W) bool: geometric and centre of mass inside the support
+    #   hull; None when the environment was built with with_com_mask=False
 
 
 @struct.dataclass

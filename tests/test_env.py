@@ -678,3 +678,17 @@ def test_palletization_rejects_unknown_stability_and_termination_mask():
         Palletization(TINY_CONFIG, stability="bogus")
     with pytest.raises(ValueError, match=r"termination_mask must be one of .*got 'bogus'"):
         Palletization(TINY_CONFIG, termination_mask="bogus")
+
+
+def test_without_com_mask_observation_has_the_same_other_masks_and_no_com_mask():
+    config = EnvConfig(buffer_size=2)
+    key = jax.random.key(3)
+    _, full = Palletization(config).reset(key)
+    _, lean = Palletization(config, with_com_mask=False).reset(key)
+    assert lean.observation.com_mask is None
+    np.testing.assert_array_equal(lean.observation.support_mask, full.observation.support_mask)
+    np.testing.assert_array_equal(lean.observation.geometric_mask, full.observation.geometric_mask)
+    with pytest.raises(ValueError, match="with_com_mask=False"):
+        Palletization(config, stability="com", with_com_mask=False)
+    with pytest.raises(ValueError, match="with_com_mask=False"):
+        Palletization(config, termination_mask="com", with_com_mask=False)
