@@ -90,6 +90,124 @@ def evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_orientations(text: str) -> tuple[int, ...]:
+    """'all' or a comma list of orientation indices 0..5."""
+    if text == "all":
+        return tuple(range(6))
+    try:
+        values = tuple(sorted({int(part) for part in text.split(",") if part.strip()}))
+    except ValueError:
+        values = ()
+    if not values or any(not 0 <= value <= 5 for value in values):
+        raise ValueError(f"--orientations must be 'all' or a comma list of 0..5, got {text!r}")
+    return values
+
+
+def collect(args: argparse.Namespace) -> int:
+    """Run a planner, physics-label the buffered boxes of uniformly sampled visited states, append to a dataset."""
+    for name, low in (("states", 1), ("draws", 1), ("iteration", 0), ("episodes_per_batch", 1),
+                      ("states_per_episode", 1)):
+        if getattr(args, name) < low:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    orientations = _parse_orientations(args.orientations)
+    config = _env_config(args)
+
+    import jax
+    from tqdm import tqdm
+
+    from palletjax import dataset
+    from palletjax.env import Palletization
+    from palletjax.heuristics import make_planner
+    from palletjax.io import atomic_write_json
+    from palletjax.physics import Labeller, PhysicsConfig
+
+    physics_config = PhysicsConfig(num_draws=args.draws, max_free=args.max_free, max_static=args.max_static,
+                                   settle_time=args.settle_time)
+    # The CoM mask costs ~40 % of a step: built only when the policy or the judge reads it.
+    env = Palletization(config, stability=args.stability, with_com_mask="com" in (args.mask, args.stability))
+    planner = make_planner(args.policy, config, mask=args.mask)
+    labeller = Labeller(config, physics_config)
+    store = dataset.Dataset(args.out)
+    store.hashes()  # checks the index and every shard's checksum before any physics runs
+    start = time.perf_counter()
+    with tqdm(total=args.states, desc=f"collect {args.policy}", unit="state") as bar:
+        samples = dataset.collect(
+            jax.random.key(args.seed), env, planner, args.states, labeller, source=args.policy,
+            iteration=args.iteration, seed=args.seed, orientations=orientations,
+            episodes_per_batch=args.episodes_per_batch, states_per_episode=args.states_per_episode,
+            progress=bar.update,
+        )
+    elapsed = time.perf_counter() - start
+    meta = {"policy": args.policy, "mask": args.mask, "stability": args.stability, "seed": args.seed,
+            "iteration": args.iteration, "states": args.states, "orientations": list(orientations),
+            "physics": dataclasses.asdict(physics_config), "env": dataclasses.asdict(config),
+            "device": jax.devices()[0].device_kind, "seconds": elapsed}
+    written = store.append(samples, config, meta)
+    summary = dataset.summarize(samples)
+    rollouts = summary["simulated_cells"] * physics_config.num_draws
+    summary.update({"written": written, "dataset_samples": len(store), "seconds": elapsed,
+                    "samples_per_second": summary["samples"] / max(elapsed, 1e-9),
+                    "rollouts_per_second": rollouts / max(elapsed, 1e-9)})
+    print(f"policy={args.policy} N={config.buffer_size} K={physics_config.num_draws} states={args.states} "
+          f"seed={args.seed} iteration={args.iteration}")
+    print(f"  samples        {summary['samples']} ({written} new, {len(store)} in {args.out})")
+    print(f"  stable         {100 * summary['stable_fraction']:.1f} % of {summary['geometric_cells']} geometric cells "
+          f"(probability >= 0.5)")
+    print(f"  labelling      {summary['samples_per_second']:.1f} samples/s, {summary['rollouts_per_second']:.0f} "
+          f"rollouts/s ({summary['simulated_cells']} cells x {physics_config.num_draws} draws in {elapsed:.1f} s, "
+          f"{jax.devices()[0].device_kind})")
+    if args.json:
+        atomic_write_json(args.json, {**summary, **meta})
+    return 0
+
+
+def train_mask(args: argparse.Namespace) -> int:
+    """Train the U-Net mask on a dataset's train split, early-stopping on validation IoU; resumes from --out."""
+    for name, low in (("epochs", 1), ("batch_size", 1), ("patience", 1)):
+        if getattr(args, name) < low:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    if not args.lr > 0:
+        raise ValueError(f"--lr must be > 0, got {args.lr}")
+    if not 0.0 <= args.validation_fraction < 1.0:
+        raise ValueError(f"--validation-fraction must be in [0, 1), got {args.validation_fraction}")
+
+    import os
+
+    from palletjax import dataset, mask_model
+    from palletjax.io import atomic_write_json
+
+    store = dataset.Dataset(args.data)
+    samples = store.load()
+    if samples is None:
+        raise ValueError(f"--data {args.data} holds no samples")
+    train_samples = dataset.split(samples, "train", args.validation_fraction)
+    validation_samples = dataset.split(samples, "validation", args.validation_fraction)
+    length, width = samples.grid
+    model_config = mask_model.MaskModelConfig(length, width, store.height_limit or args.height_limit,
+                                              features=tuple(args.features))
+    train_config = mask_model.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr,
+                                          patience=args.patience, positive_weight=args.positive_weight,
+                                          seed=args.seed)
+    print(f"data={args.data}: {len(train_samples)} train / {len(validation_samples)} validation samples "
+          f"(split by episode), grid {length}x{width}, H={model_config.height_limit}")
+    model = mask_model.MaskModel(model_config)
+    result = mask_model.train(model, train_samples, validation_samples, train_config, checkpoint_dir=args.out,
+                              extra_config={"data": os.path.abspath(args.data),
+                                            "validation_fraction": args.validation_fraction})
+    report = {"best_epoch": result.best_epoch, "step": result.step, "stopped_early": result.stopped_early,
+              "history": result.history, "model": model_config.to_json(),
+              "train": dataclasses.asdict(train_config)}
+    if len(validation_samples):
+        report["validation"] = mask_model.evaluate(model, result.params, validation_samples, args.batch_size)
+        metrics = report["validation"]
+        print(f"  best epoch {result.best_epoch}: validation IoU {metrics['iou']:.4f}, precision "
+              f"{metrics['precision']:.4f}, recall {metrics['recall']:.4f}, false-stable "
+              f"{metrics['false_stable_rate']:.4f}, ECE {metrics['ece']:.4f}")
+    atomic_write_json(os.path.join(args.out, "metrics.json"), report)
+    print(f"  checkpoints and metrics.json in {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="palletjax", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -107,6 +225,45 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate_parser.add_argument("--render", default=None, help="draw episode 0's final pallet to this PNG")
     _add_env_arguments(evaluate_parser)
     evaluate_parser.set_defaults(handler=evaluate)
+
+    collect_parser = commands.add_parser("collect", help="physics-label visited states of a planner into a dataset")
+    collect_parser.add_argument("--policy", choices=("dbl", "hm", "random"), default="dbl")
+    collect_parser.add_argument("--mask", choices=("support", "com", "geometric"), default="support",
+                                help="the mask the policy is restricted to (default: support)")
+    collect_parser.add_argument("--stability", choices=("support", "com"), default="support",
+                                help="the rule that judges the policy's placements (default: support)")
+    collect_parser.add_argument("--states", type=int, default=2000, help="visited states to label")
+    collect_parser.add_argument("--out", required=True, help="dataset folder (created or appended to)")
+    collect_parser.add_argument("--draws", type=int, default=16, help="K noise draws per cell (default 16)")
+    collect_parser.add_argument("--seed", type=int, default=0)
+    collect_parser.add_argument("--iteration", type=int, default=0, help="outer-loop iteration, stored per sample")
+    collect_parser.add_argument("--orientations", default="all", help="'all' or a comma list of 0..5")
+    collect_parser.add_argument("--max-free", type=int, default=4, help="boxes simulated free (physics)")
+    collect_parser.add_argument("--max-static", type=int, default=8, help="static neighbour boxes (physics)")
+    collect_parser.add_argument("--settle-time", type=float, default=0.5, help="seconds of settling (physics)")
+    collect_parser.add_argument("--episodes-per-batch", type=int, default=32, help="episodes per compiled rollout")
+    collect_parser.add_argument("--states-per-episode", type=int, default=4,
+                                help="states drawn per episode of a batch, on average")
+    collect_parser.add_argument("--json", default=None, help="write the summary here")
+    _add_env_arguments(collect_parser)
+    collect_parser.set_defaults(handler=collect)
+
+    train_mask_parser = commands.add_parser("train-mask", help="train the U-Net stability mask on a dataset")
+    train_mask_parser.add_argument("--data", required=True, help="dataset folder written by `collect`")
+    train_mask_parser.add_argument("--out", required=True, help="run folder: checkpoints, metrics.json; resumed")
+    train_mask_parser.add_argument("--epochs", type=int, default=30)
+    train_mask_parser.add_argument("--batch-size", type=int, default=64)
+    train_mask_parser.add_argument("--lr", type=float, default=1e-3)
+    train_mask_parser.add_argument("--patience", type=int, default=5, help="epochs without a better validation IoU")
+    train_mask_parser.add_argument("--positive-weight", type=float, default=1.0, help="BCE weight of the stable class")
+    train_mask_parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128],
+                                   help="U-Net channels per level (default 32 64 128)")
+    train_mask_parser.add_argument("--validation-fraction", type=float, default=0.1,
+                                   help="share of episodes held out (default 0.1)")
+    train_mask_parser.add_argument("--height-limit", type=int, default=25,
+                                   help="H, used only if the dataset does not record it")
+    train_mask_parser.add_argument("--seed", type=int, default=0)
+    train_mask_parser.set_defaults(handler=train_mask)
     return parser
 
 

@@ -1,7 +1,8 @@
 """On-disk dataset of physics-labelled placements: (heightmap, oriented box, stability probability).
 
 Layout of a dataset folder:
-  index.json            {"format", "version", "grid": [L, W], "max_boxes": B, "shards": [...]}, one
+  index.json            {"format", "version", "grid": [L, W], "height_limit": H, "max_boxes": B,
+                        "shards": [...]}, one
                         entry per shard: file name, sample count, sha256 of the file, metadata
   shard-00000-<sha>.npz  one append's samples, every `Samples` field plus `sample_hash`
 
@@ -23,6 +24,7 @@ earlier in the same append. The train / validation split is by episode: a stable
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import io
 import json
@@ -40,7 +42,7 @@ from palletjax.env import Palletization
 from palletjax.heuristics import Planner
 from palletjax.io import atomic_write_bytes, atomic_write_json
 from palletjax.rollout import make_visited_states
-from palletjax.types import ORIENTATIONS, EnvConfig, EnvState, box_size_table
+from palletjax.types import ORIENTATIONS, EnvConfig, EnvState
 
 FORMAT = "palletjax-dataset"
 VERSION = 1
@@ -264,7 +266,8 @@ class Dataset:
 
     def _read_index(self) -> dict:
         if not os.path.exists(self.index_path):
-            return {"format": FORMAT, "version": VERSION, "grid": None, "max_boxes": None, "shards": []}
+            return {"format": FORMAT, "version": VERSION, "grid": None, "max_boxes": None, "height_limit": None,
+                    "shards": []}
         try:
             with open(self.index_path) as file:
                 index = json.load(file)
@@ -343,22 +346,35 @@ class Dataset:
         samples = concatenate(parts)
         return samples if split_name is None else split(samples, split_name, validation_fraction)
 
-    def append(self, samples: Samples, meta: dict | None = None) -> int:
+    @property
+    def height_limit(self) -> int | None:
+        """H of the pallet the samples come from (normalises heights for the model); None if empty."""
+        return self.index.get("height_limit")
+
+    def append(self, samples: Samples, env_config: EnvConfig | None = None, meta: dict | None = None) -> int:
         """Write the samples not already stored as a new shard; returns how many were written.
 
         Args:
           samples: the new samples; their grid and box count must match the dataset's.
+          env_config: the environment they come from; its pallet (L, W, H) must match the dataset's.
           meta: JSON-serialisable facts about the collection (policy, physics config, ...),
             kept in the shard's index entry.
         """
         if len(samples) == 0:
             return 0
         grid, boxes = list(samples.grid), samples.max_boxes
+        height = None if env_config is None else int(env_config.height_limit)
+        if env_config is not None and [env_config.pallet_length, env_config.pallet_width] != grid:
+            env_grid = [env_config.pallet_length, env_config.pallet_width]
+            raise ValueError(f"samples have grid {grid} but env_config has {env_grid}")
         if self.index["grid"] is not None and (self.index["grid"] != grid or self.index["max_boxes"] != boxes):
             raise ValueError(
                 f"samples have grid {grid} and {boxes} boxes, the dataset at {self.path} has "
                 f"{self.index['grid']} and {self.index['max_boxes']}"
             )
+        stored_height = self.index.get("height_limit")
+        if height is not None and stored_height is not None and height != stored_height:
+            raise ValueError(f"env_config.height_limit is {height}, the dataset at {self.path} has {stored_height}")
         hashes = sample_hashes(samples)
         keep = first_occurrences(hashes, exclude=self.hashes())
         if not keep.any():
@@ -371,7 +387,8 @@ class Dataset:
         name = f"shard-{len(self.index['shards']):05d}-{digest[:12]}.npz"
         entry = {"file": name, "num_samples": len(samples), "sha256": digest, "bytes": len(data),
                  "meta": meta or {}}
-        index = {**self.index, "grid": grid, "max_boxes": boxes, "shards": [*self.index["shards"], entry]}
+        index = {**self.index, "grid": grid, "max_boxes": boxes, "shards": [*self.index["shards"], entry],
+                 "height_limit": stored_height if height is None else height}
         os.makedirs(self.path, exist_ok=True)
         atomic_write_bytes(os.path.join(self.path, name), data)
         atomic_write_json(self.index_path, index)
@@ -384,6 +401,14 @@ class Dataset:
 # ---------------------------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=8)
+def _visitor(env: Palletization, policy: Planner):
+    """The compiled visited-states rollout of (env, policy), kept so repeated collections (one per
+    outer-loop iteration, say) compile it once."""
+    return make_visited_states(env, policy)
+
+
+@functools.lru_cache(maxsize=8)
 def _geometric_masks(config: EnvConfig):
     """jit: heightmaps (P, L, W), oriented dims (P, 3) -> (P, L, W) bool geometric masks."""
 
@@ -391,6 +416,31 @@ def _geometric_masks(config: EnvConfig):
         return geometry.geometric_feasible(geometry.resting_height(heightmap, dims, config), dims, config)
 
     return jax.jit(jax.vmap(one))
+
+
+def _to_host(states: EnvState) -> EnvState:
+    """The states as numpy arrays (host indexing is cheap; eager device gathers compile per shape).
+
+    PRNG keys become raw key data; nothing downstream of the rollout reads them.
+    """
+
+    def host(leaf):
+        if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            leaf = jax.random.key_data(leaf)
+        return np.asarray(leaf)
+
+    return jax.tree.map(host, states)
+
+
+def _in_buckets(function, *arrays: np.ndarray) -> np.ndarray:
+    """function(*arrays) with the leading axis padded to a power of two, so few shapes compile."""
+    count = len(arrays[0])
+    size = 1 << max(0, (count - 1).bit_length())
+    padded = [
+        np.concatenate([a, np.repeat(a[:1], size - count, axis=0)]) if count else np.zeros((1, *a.shape[1:]), a.dtype)
+        for a in arrays
+    ]
+    return np.asarray(function(*(jnp.asarray(a) for a in padded)))[:count]
 
 
 def _state_pairs(state: dict[str, np.ndarray], config: EnvConfig, orientations: tuple[int, ...]):
@@ -447,7 +497,7 @@ def collect(
       source, iteration, seed: metadata stored with every sample (and keying the split).
       orientations: orientation indices 0..5 to label for each box.
       progress: called with the number of states labelled after each batch.
-    Returns: Samples (deduplicated), None-free; empty if nothing was feasible.
+    Returns: Samples (deduplicated); empty if no drawn state had a feasible placement.
     """
     config = env.config
     if num_states < 1:
@@ -458,19 +508,19 @@ def collect(
         )
     if not orientations or any(o not in range(len(ORIENTATIONS)) for o in orientations):
         raise ValueError(f"orientations must be a non-empty subset of 0..5, got {orientations!r}")
-    visit = make_visited_states(env, policy)
+    visit = _visitor(env, policy)
     geometric_masks = _geometric_masks(config)
     parts: list[Samples] = []
     remaining, batch = num_states, 0
     while remaining > 0:
         key, episodes_key, pick_key, label_key = jax.random.split(key, 4)
-        states = visit(jax.random.split(episodes_key, episodes_per_batch))  # (E, T, ...)
-        live = ~np.asarray(states.done)  # (E, T); step 0 is always live
+        states = _to_host(visit(jax.random.split(episodes_key, episodes_per_batch)))  # (E, T, ...)
+        live = ~states.done  # (E, T); step 0 is always live
         scores = np.where(live, np.asarray(jax.random.uniform(pick_key, live.shape)), np.inf)
         quota = min(remaining, states_per_episode * episodes_per_batch, int(live.sum()))
         flat = np.argsort(scores, axis=None, kind="stable")[:quota]
         episode_index, step_index = np.unravel_index(flat, live.shape)
-        host = {name: np.asarray(getattr(states, name))[episode_index, step_index]
+        host = {name: getattr(states, name)[episode_index, step_index]
                 for name in ("queue_sizes", "queue_masses", "buffer_index", "buffer_valid")}
 
         rows, slots, orients, dims, masses = [], [], [], [], []
@@ -482,7 +532,7 @@ def collect(
         rows = np.asarray(rows, np.int64)
         pair_states = jax.tree.map(lambda leaf: leaf[episode_index[rows], step_index[rows]], states)
         dims = np.asarray(dims, np.int32).reshape(-1, 3)
-        geometric = np.asarray(geometric_masks(pair_states.heightmap, jnp.asarray(dims)))
+        geometric = _in_buckets(geometric_masks, pair_states.heightmap, dims)
         feasible = geometric.reshape(len(rows), -1).any(axis=1)
         if feasible.any():
             chosen = np.nonzero(feasible)[0]
@@ -490,7 +540,7 @@ def collect(
             labels = labeller.label(label_key, pair_states, dims[chosen], np.asarray(masses, np.float32)[chosen])
             count = len(chosen)
             parts.append(make_samples(
-                heightmap=np.asarray(pair_states.heightmap),
+                heightmap=pair_states.heightmap,
                 box_dims=dims[chosen],
                 box_mass=np.asarray(masses, np.float32)[chosen],
                 probability=np.asarray(labels.probability),
@@ -504,12 +554,12 @@ def collect(
                 episode_step=step_index[rows[chosen]],
                 slot=np.asarray(slots)[chosen],
                 orientation=np.asarray(orients)[chosen],
-                placed_corner=np.asarray(pair_states.placed_corner),
-                placed_dims=np.asarray(pair_states.placed_dims),
-                placed_masses=np.asarray(pair_states.placed_masses),
-                placed_position=np.asarray(pair_states.placed_position),
-                placed_quaternion=np.asarray(pair_states.placed_quaternion),
-                num_placed=np.asarray(pair_states.num_placed),
+                placed_corner=pair_states.placed_corner,
+                placed_dims=pair_states.placed_dims,
+                placed_masses=pair_states.placed_masses,
+                placed_position=pair_states.placed_position,
+                placed_quaternion=pair_states.placed_quaternion,
+                num_placed=pair_states.num_placed,
             ))  # fmt: skip
         remaining -= quota
         batch += 1

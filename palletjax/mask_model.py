@@ -1,0 +1,485 @@
+"""The learned action mask: a small Flax U-Net from (heightmap, box) to per-cell stability logits.
+
+Linen, not NNX: the network is used as a pure function `apply(params, x)` inside jitted and vmapped
+code (the environment's mask every step, the PPO learner), and Linen's parameters are a plain pytree
+that orbax saves and optax updates with no module state to split or merge. The network has no
+normalisation layers: BatchNorm would add state, and GroupNorm / InstanceNorm subtract the spatial
+mean, which is exactly where the box planes (constant over the grid) put their information.
+
+Input: 4 planes over the pallet grid: heightmap / H, and the oriented box's l / L, w / W, h / H
+broadcast over the grid. The grid is padded up to a multiple of 2^depth (25 -> 28 for two poolings;
+the pad reads as a wall at the height limit) and the output is cropped back to (L, W) logits.
+Loss and metrics count only geometrically feasible cells: the rest are infeasible by construction.
+
+Training (`train`) is the impure host loop: jitted steps over the train split, validation metrics
+each epoch, early stopping on validation IoU, and an orbax checkpoint (`checkpoint.py`) per epoch
+that a later call resumes from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from typing import Any, Callable, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from palletjax import checkpoint, geometry
+from palletjax.types import EnvConfig, Observation
+
+NUM_BINS = 10  # calibration bins over the predicted probability
+
+
+@dataclasses.dataclass(frozen=True)
+class MaskModelConfig:
+    """Static network configuration: everything needed to rebuild the network (stored with checkpoints)."""
+
+    pallet_length: int = 25  # L, cells
+    pallet_width: int = 25  # W, cells
+    height_limit: int = 25  # H, inches: normalises heights
+    features: tuple[int, ...] = (32, 64, 128)  # channels per level; len - 1 poolings
+
+    def __post_init__(self) -> None:
+        for name in ("pallet_length", "pallet_width", "height_limit"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"MaskModelConfig.{name} must be a positive integer, got {value!r}")
+        if len(self.features) < 1 or any(not isinstance(f, int) or f < 1 for f in self.features):
+            raise ValueError(f"MaskModelConfig.features must be positive integers, got {self.features!r}")
+
+    @classmethod
+    def for_env(cls, config: EnvConfig, **kwargs) -> "MaskModelConfig":
+        """The network for an environment's grid."""
+        return cls(config.pallet_length, config.pallet_width, config.height_limit, **kwargs)
+
+    @property
+    def depth(self) -> int:
+        """Poolings (and upsamplings)."""
+        return len(self.features) - 1
+
+    @property
+    def padded_shape(self) -> tuple[int, int]:
+        """(L', W'): the grid rounded up to a multiple of 2^depth."""
+        step = 2**self.depth
+        return (math.ceil(self.pallet_length / step) * step, math.ceil(self.pallet_width / step) * step)
+
+    def to_json(self) -> dict:
+        return {**dataclasses.asdict(self), "features": list(self.features)}
+
+    @classmethod
+    def from_json(cls, payload: dict) -> "MaskModelConfig":
+        return cls(**{**payload, "features": tuple(payload["features"])})
+
+
+class _ConvBlock(nn.Module):
+    """Two 3x3 'SAME' convolutions with ReLU."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        for _ in range(2):
+            x = nn.Conv(self.features, (3, 3), padding="SAME")(x)
+            x = nn.relu(x)
+        return x
+
+
+class UNet(nn.Module):
+    """(B, L', W', C) -> (B, L', W') logits; L', W' multiples of 2^(len(features) - 1)."""
+
+    features: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, x):
+        skips = []
+        for width in self.features[:-1]:
+            x = _ConvBlock(width)(x)
+            skips.append(x)
+            x = nn.max_pool(x, (2, 2), strides=(2, 2))
+        x = _ConvBlock(self.features[-1])(x)
+        for width, skip in zip(reversed(self.features[:-1]), reversed(skips)):
+            x = nn.ConvTranspose(width, (2, 2), strides=(2, 2))(x)
+            x = _ConvBlock(width)(jnp.concatenate([x, skip], axis=-1))
+        return nn.Conv(1, (1, 1))(x)[..., 0]
+
+
+class MaskModel:
+    """The network and its pure functions of `params`. Holds only static configuration."""
+
+    def __init__(self, config: MaskModelConfig):
+        self.config = config
+        self.network = UNet(config.features)
+
+    def inputs(self, heightmaps: jax.Array, boxes: jax.Array) -> jax.Array:
+        """(B, L, W) int heights, (B, 3) oriented dims -> (B, L', W', 4) float32 normalised planes."""
+        config = self.config
+        scale = jnp.array([config.pallet_length, config.pallet_width, config.height_limit], jnp.float32)
+        height = heightmaps.astype(jnp.float32) / config.height_limit
+        pad_x = config.padded_shape[0] - config.pallet_length
+        pad_y = config.padded_shape[1] - config.pallet_width
+        height = jnp.pad(height, ((0, 0), (0, pad_x), (0, pad_y)), constant_values=1.0)  # a wall
+        box = boxes.astype(jnp.float32) / scale  # (B, 3)
+        planes = jnp.broadcast_to(box[:, None, None, :], (*height.shape, 3))
+        return jnp.concatenate([height[..., None], planes], axis=-1)
+
+    def init(self, key: jax.Array) -> Any:
+        """Fresh parameters."""
+        heightmaps = jnp.zeros((1, self.config.pallet_length, self.config.pallet_width), jnp.int32)
+        return _compiled_init(self.config)(key, self.inputs(heightmaps, jnp.ones((1, 3), jnp.int32)))
+
+    def logits(self, params, heightmaps: jax.Array, boxes: jax.Array) -> jax.Array:
+        """(B, L, W) int32 heightmaps, (B, 3) int32 oriented boxes -> (B, L, W) float32 logits."""
+        out = self.network.apply(params, self.inputs(heightmaps, boxes))
+        return out[:, : self.config.pallet_length, : self.config.pallet_width]
+
+    def predict(self, params, heightmaps: jax.Array, boxes: jax.Array) -> jax.Array:
+        """(B, L, W) heightmaps, (B, 3) oriented boxes -> (B, L, W) float32 probability of stability."""
+        return jax.nn.sigmoid(self.logits(params, heightmaps, boxes))
+
+    def buffer_probability(self, params, observation: Observation) -> jax.Array:
+        """(N, 6, L, W) float32 stability probability of every buffered box in every orientation."""
+        oriented = geometry.all_orientations(observation.buffer_dims).reshape(-1, 3)  # (N*6, 3)
+        heightmaps = jnp.broadcast_to(observation.heightmap, (oriented.shape[0], *observation.heightmap.shape))
+        return self.predict(params, heightmaps, oriented).reshape(observation.geometric_mask.shape)
+
+    def buffer_mask(self, params, observation: Observation, threshold: float | jax.Array = 0.5) -> jax.Array:
+        """(N, 6, L, W) bool: predicted stable (probability >= threshold) and geometrically feasible."""
+        return (self.buffer_probability(params, observation) >= threshold) & observation.geometric_mask
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_init(config: MaskModelConfig):
+    """The network's init under jit, one per config: eager Linen init dispatches every initialiser op
+    on its own, and threefry draws are slow to compile on the CPU, so compile them once, together."""
+    return jax.jit(UNet(config.features).init)
+
+
+# ---------------------------------------------------------------------------------------------
+# Loss and metrics
+# ---------------------------------------------------------------------------------------------
+
+
+def masked_bce(
+    logits: jax.Array, target: jax.Array, mask: jax.Array, positive_weight: float | jax.Array = 1.0
+) -> jax.Array:
+    """() mean binary cross-entropy over `mask` cells against soft targets in [0, 1].
+
+    positive_weight scales the stable term: w t (-log s(z)) + (1 - t)(-log(1 - s(z))).
+    """
+    mask = mask.astype(jnp.float32)
+    target = target.astype(jnp.float32)
+    per_cell = positive_weight * target * jax.nn.softplus(-logits) + (1.0 - target) * jax.nn.softplus(logits)
+    return jnp.sum(per_cell * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+class MetricCounts(NamedTuple):
+    """Sums over cells, additive across batches; `finalize_metrics` turns them into rates."""
+
+    true_stable: jax.Array  # () float32: predicted stable, physically stable
+    false_stable: jax.Array  # () predicted stable, physically unstable (the dangerous error)
+    false_unstable: jax.Array  # () predicted unstable, physically stable
+    true_unstable: jax.Array  # ()
+    loss_sum: jax.Array  # () sum of per-cell BCE (positive weight 1)
+    bin_count: jax.Array  # (10,) cells per predicted-probability bin
+    bin_predicted: jax.Array  # (10,) sum of predicted probability per bin
+    bin_target: jax.Array  # (10,) sum of target probability per bin
+
+
+def metric_counts(probability: jax.Array, target: jax.Array, mask: jax.Array, threshold: float = 0.5) -> MetricCounts:
+    """Counts over `mask` cells: predicted probability and target probability, any matching shapes."""
+    mask = mask.astype(bool)
+    weight = mask.astype(jnp.float32)
+    predicted = probability >= threshold
+    truth = target >= threshold
+
+    def count(condition):
+        return jnp.sum(jnp.where(condition & mask, 1.0, 0.0))
+
+    clipped = jnp.clip(probability, 1e-7, 1.0 - 1e-7)
+    bce = -(target * jnp.log(clipped) + (1.0 - target) * jnp.log1p(-clipped))
+    bins = jnp.clip((probability * NUM_BINS).astype(jnp.int32), 0, NUM_BINS - 1)
+    one_hot = jax.nn.one_hot(bins, NUM_BINS) * weight[..., None]
+    axes = tuple(range(probability.ndim))
+    return MetricCounts(
+        true_stable=count(predicted & truth),
+        false_stable=count(predicted & ~truth),
+        false_unstable=count(~predicted & truth),
+        true_unstable=count(~predicted & ~truth),
+        loss_sum=jnp.sum(bce * weight),
+        bin_count=jnp.sum(one_hot, axis=axes),
+        bin_predicted=jnp.sum(one_hot * probability[..., None], axis=axes),
+        bin_target=jnp.sum(one_hot * target[..., None], axis=axes),
+    )
+
+
+def add_counts(a: MetricCounts, b: MetricCounts) -> MetricCounts:
+    return jax.tree.map(lambda x, y: x + y, a, b)
+
+
+def finalize_metrics(counts: MetricCounts) -> dict:
+    """Host: IoU of the stable class, precision, recall, false-stable rate, ECE and the reliability curve.
+
+    false_stable_rate = FP / (FP + TN): the fraction of physically unstable cells predicted stable.
+    ECE = sum over bins of (cells in bin / cells) * |mean predicted - mean target|, 10 equal bins.
+    """
+    c = jax.tree.map(lambda x: np.asarray(x, np.float64), counts)
+    tp, fp, fn, tn = c.true_stable, c.false_stable, c.false_unstable, c.true_unstable
+    cells = tp + fp + fn + tn
+    filled = c.bin_count > 0
+    mean_predicted = np.where(filled, c.bin_predicted / np.maximum(c.bin_count, 1), np.nan)
+    mean_target = np.where(filled, c.bin_target / np.maximum(c.bin_count, 1), np.nan)
+    gaps = np.where(filled, np.abs(np.nan_to_num(mean_predicted) - np.nan_to_num(mean_target)), 0.0)
+    return {
+        "iou": float(tp / max(1.0, tp + fp + fn)) if tp + fp + fn > 0 else 1.0,
+        "precision": float(tp / max(1.0, tp + fp)),
+        "recall": float(tp / max(1.0, tp + fn)),
+        "false_stable_rate": float(fp / max(1.0, fp + tn)),
+        "accuracy": float((tp + tn) / max(1.0, cells)),
+        "loss": float(c.loss_sum / max(1.0, cells)),
+        "ece": float(np.sum(c.bin_count * gaps) / max(1.0, cells)),
+        "cells": int(cells),
+        "stable_fraction": float((tp + fn) / max(1.0, cells)),
+        "reliability": {
+            "bin_edges": np.linspace(0.0, 1.0, NUM_BINS + 1).tolist(),
+            "count": c.bin_count.astype(int).tolist(),
+            "mean_predicted": [None if np.isnan(v) else float(v) for v in mean_predicted],
+            "mean_target": [None if np.isnan(v) else float(v) for v in mean_target],
+        },
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Training settings (stored with checkpoints)."""
+
+    epochs: int = 30
+    batch_size: int = 64
+    learning_rate: float = 1e-3
+    patience: int = 5  # epochs without a better validation IoU before stopping
+    positive_weight: float = 1.0  # weight of the stable class in the BCE
+    seed: int = 0  # parameter init and per-epoch shuffles
+
+    def __post_init__(self) -> None:
+        for name, low in (("epochs", 1), ("batch_size", 1), ("patience", 1)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < low:
+                raise ValueError(f"TrainConfig.{name} must be an integer >= {low}, got {value!r}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"TrainConfig.learning_rate must be > 0, got {self.learning_rate!r}")
+        if not self.positive_weight > 0:
+            raise ValueError(f"TrainConfig.positive_weight must be > 0, got {self.positive_weight!r}")
+
+
+class Batch(NamedTuple):
+    heightmap: jax.Array  # (B, L, W) int32
+    box_dims: jax.Array  # (B, 3) int32
+    probability: jax.Array  # (B, L, W) float32 target
+    geometric: jax.Array  # (B, L, W) bool; all False for padding samples
+
+
+def make_batch(data, indices: np.ndarray, valid: np.ndarray | None = None) -> Batch:
+    """Gather rows of any object with heightmap, box_dims, probability, geometric (e.g. dataset.Samples)."""
+    geometric = np.asarray(data.geometric)[indices]
+    if valid is not None:
+        geometric = geometric & valid[:, None, None]
+    return Batch(
+        jnp.asarray(np.asarray(data.heightmap)[indices], jnp.int32),
+        jnp.asarray(np.asarray(data.box_dims)[indices], jnp.int32),
+        jnp.asarray(np.asarray(data.probability)[indices], jnp.float32),
+        jnp.asarray(geometric),
+    )
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    return optax.adam(config.learning_rate)
+
+
+def make_train_step(model: MaskModel, optimizer: optax.GradientTransformation, positive_weight: float = 1.0):
+    """-> jitted step(params, opt_state, batch) -> (params, opt_state, loss ())."""
+
+    def loss_fn(params, batch: Batch):
+        logits = model.logits(params, batch.heightmap, batch.box_dims)
+        return masked_bce(logits, batch.probability, batch.geometric, positive_weight)
+
+    def step(params, opt_state, batch: Batch):
+        loss, grads = jax.value_and_grad(loss_fn)(params, batch)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss
+
+    return jax.jit(step)
+
+
+def make_eval_step(model: MaskModel):
+    """-> jitted evaluate(params, batch) -> MetricCounts over the batch's geometric cells."""
+
+    def evaluate(params, batch: Batch) -> MetricCounts:
+        probability = model.predict(params, batch.heightmap, batch.box_dims)
+        return metric_counts(probability, batch.probability, batch.geometric)
+
+    return jax.jit(evaluate)
+
+
+# Compiled steps kept per setting, so repeated `train` / `evaluate` calls (a resume, one training per
+# outer-loop iteration, the final evaluation) compile once.
+@functools.lru_cache(maxsize=8)
+def _compiled_train_step(model_config: MaskModelConfig, learning_rate: float, positive_weight: float):
+    optimizer = make_optimizer(TrainConfig(learning_rate=learning_rate))
+    return make_train_step(MaskModel(model_config), optimizer, positive_weight)
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_eval_step(model_config: MaskModelConfig):
+    return make_eval_step(MaskModel(model_config))
+
+
+def evaluate(model: MaskModel, params, data, batch_size: int = 256) -> dict:
+    """Metrics of `params` on every sample of `data` (host loop over fixed-size batches)."""
+    eval_step = _compiled_eval_step(model.config)
+    count = len(data.heightmap)
+    total = None
+    for begin in range(0, count, batch_size):
+        indices = np.arange(begin, begin + batch_size)
+        valid = indices < count
+        counts = eval_step(params, make_batch(data, np.minimum(indices, count - 1), valid))
+        total = counts if total is None else add_counts(total, counts)
+    if total is None:
+        zeros = jnp.zeros(())
+        total = MetricCounts(zeros, zeros, zeros, zeros, zeros, *(jnp.zeros(NUM_BINS),) * 3)
+    return finalize_metrics(total)
+
+
+class TrainResult(NamedTuple):
+    params: Any  # the best parameters by validation IoU
+    history: list  # one dict per epoch: train loss, validation metrics
+    step: int  # optimiser steps taken in all (across resumes)
+    best_epoch: int  # 1-based epoch of `params`
+    stopped_early: bool
+
+
+def epoch_order(seed: int, epoch: int, count: int, batch_size: int) -> np.ndarray:
+    """(num_batches, batch_size) sample indices for an epoch: a seeded shuffle, wrapped to whole batches."""
+    order = np.random.default_rng([seed, epoch]).permutation(count)
+    num_batches = max(1, math.ceil(count / batch_size))
+    return np.resize(order, num_batches * batch_size).reshape(num_batches, batch_size)
+
+
+def train(
+    model: MaskModel,
+    train_data,
+    validation_data,
+    config: TrainConfig,
+    checkpoint_dir: str | None = None,
+    progress: bool = True,
+    extra_config: dict | None = None,
+    log: Callable[[str], None] | None = print,
+) -> TrainResult:
+    """Impure host loop: epochs of jitted steps, validation each epoch, early stopping, checkpoints.
+
+    With `checkpoint_dir`, each epoch ends with a checkpoint (params, optimiser state, step, the best
+    params, and the JSON model / training configs and history); a later call with the same folder
+    resumes after the last completed epoch, with the same shuffles as an uninterrupted run.
+
+    Args:
+      train_data, validation_data: objects with heightmap (M, L, W), box_dims (M, 3), probability
+        (M, L, W) and geometric (M, L, W) arrays, e.g. dataset.Samples.
+      extra_config: more JSON stored with each checkpoint (say, the dataset path).
+    """
+    count = len(train_data.heightmap)
+    if count == 0:
+        raise ValueError("train_data is empty")
+    optimizer = make_optimizer(config)
+    train_step = _compiled_train_step(model.config, config.learning_rate, config.positive_weight)
+    params = model.init(jax.random.PRNGKey(config.seed))
+    opt_state = optimizer.init(params)
+    best_params, history, step, start_epoch = params, [], 0, 0
+    best_iou, best_epoch, stale = -1.0, 0, 0
+
+    checkpointer = checkpoint.Checkpointer(checkpoint_dir) if checkpoint_dir else None
+    if checkpointer is not None and checkpointer.latest_step() is not None:
+        template = {"params": params, "opt_state": opt_state, "best_params": params, "step": 0}
+        state, saved = checkpointer.restore(template)
+        if saved["model"] != model.config.to_json():
+            raise ValueError(
+                f"checkpoint in {checkpoint_dir} is for model {saved['model']}, not {model.config.to_json()}"
+            )
+        params, opt_state, best_params = state["params"], state["opt_state"], state["best_params"]
+        step = int(state["step"])
+        history, best_iou = saved["history"], saved["best_iou"]
+        best_epoch, stale, start_epoch = saved["best_epoch"], saved["stale_epochs"], saved["epoch"]
+        if log:
+            log(f"resumed from {checkpoint_dir} at epoch {start_epoch}, step {step}")
+
+    stopped = stale >= config.patience
+    validation_count = len(validation_data.heightmap) if validation_data is not None else 0
+    for epoch in range(start_epoch, config.epochs):
+        if stopped:
+            break
+        order = epoch_order(config.seed, epoch, count, config.batch_size)
+        losses = []
+        started = time.perf_counter()
+        bar = tqdm(order, desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch", disable=not progress, leave=False)
+        for indices in bar:
+            params, opt_state, loss = train_step(params, opt_state, make_batch(train_data, indices))
+            losses.append(loss)
+            step += 1
+        train_loss = float(np.mean(np.asarray(jax.device_get(losses))))
+        seconds = time.perf_counter() - started
+        record = {"epoch": epoch + 1, "step": step, "train/loss": train_loss,
+                  "train/samples_per_second": order.size / max(seconds, 1e-9)}
+        if validation_count:
+            metrics = evaluate(model, params, validation_data, config.batch_size)
+            record.update({f"validation/{name}": value for name, value in metrics.items()})
+            iou = metrics["iou"]
+        else:  # no validation split: judge by training loss
+            iou = -train_loss
+        if iou > best_iou:
+            best_iou, best_epoch, stale, best_params = iou, epoch + 1, 0, params
+        else:
+            stale += 1
+        stopped = stale >= config.patience
+        history.append(record)
+        if log:
+            shown = f"validation IoU {record['validation/iou']:.4f}" if validation_count else "no validation"
+            log(f"epoch {epoch + 1}: train loss {train_loss:.4f}, {shown}, best epoch {best_epoch}")
+        if checkpointer is not None:
+            checkpointer.save(
+                step,
+                {"params": params, "opt_state": opt_state, "best_params": best_params, "step": step},
+                {
+                    "model": model.config.to_json(),
+                    "train": dataclasses.asdict(config),
+                    "extra": extra_config or {},
+                    "history": history,
+                    "epoch": epoch + 1,
+                    "best_iou": best_iou,
+                    "best_epoch": best_epoch,
+                    "stale_epochs": stale,
+                },
+            )
+    if checkpointer is not None:
+        checkpointer.close()
+    return TrainResult(best_params, history, step, best_epoch, stopped)
+
+
+def load_trained(directory: str, step: int | None = None) -> tuple[MaskModel, Any, dict]:
+    """-> (model, best params, saved JSON) from a `train` checkpoint folder."""
+    with checkpoint.Checkpointer(directory) as checkpointer:
+        saved = checkpointer.restore_config(step)
+        model = MaskModel(MaskModelConfig.from_json(saved["model"]))
+        params = model.init(jax.random.PRNGKey(0))
+        optimizer = make_optimizer(TrainConfig(**saved["train"]))
+        template = {"params": params, "opt_state": optimizer.init(params), "best_params": params, "step": 0}
+        state, saved = checkpointer.restore(template, step)
+    return model, state["best_params"], saved

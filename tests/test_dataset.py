@@ -1,0 +1,384 @@
+"""The labelled-placement dataset: shards and index, atomic appends, damage reports, dedup, the split,
+and collection from a policy.
+
+Most samples are synthetic numpy arrays, and most collection tests use a stand-in labeller (full
+footprint support as the "probability"), so no physics runs; one test runs the `collect` command with
+the MJX labeller on a tiny setting.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from palletjax import dataset, geometry, io as palletjax_io
+from palletjax.cli import main
+from palletjax.dataset import Dataset, DatasetError
+from palletjax.env import Palletization
+from palletjax.heuristics import make_planner
+from palletjax.physics import Labels, plan_cells, PhysicsConfig
+from palletjax.types import EnvConfig
+
+from conftest import replay_heightmap
+
+GRID = (6, 5)
+BOXES = 4
+GRID_CONFIG = EnvConfig(pallet_length=6, pallet_width=5, height_limit=7, box_sizes=((2, 2, 1),), box_counts=(4,))
+
+
+def synthetic(num_episodes: int, per_episode: int = 2, seed: int = 0, source: str = "dbl", iteration: int = 0,
+              first_episode: int = 0, grid: tuple[int, int] = GRID) -> dataset.Samples:
+    """Random but well-formed samples: `per_episode` states from each of `num_episodes` episodes."""
+    rng = np.random.default_rng(seed)
+    count = num_episodes * per_episode
+    geometric = rng.random((count, *grid)) < 0.7
+    return dataset.make_samples(
+        heightmap=rng.integers(0, 6, (count, *grid)),
+        box_dims=rng.integers(1, 4, (count, 3)),
+        box_mass=rng.uniform(1, 10, count),
+        probability=np.where(geometric, rng.integers(0, 5, (count, *grid)) / 4.0, 0.0),
+        num_draws=np.full(count, 4),
+        geometric=geometric,
+        simulated=geometric & (rng.random((count, *grid)) < 0.5),
+        source=np.full(count, source),
+        iteration=np.full(count, iteration),
+        seed=np.full(count, seed),
+        episode=first_episode + np.repeat(np.arange(num_episodes), per_episode),
+        episode_step=np.tile(np.arange(per_episode), num_episodes),
+        slot=np.zeros(count),
+        orientation=rng.integers(0, 6, count),
+        placed_corner=rng.integers(0, 5, (count, BOXES, 3)),
+        placed_dims=rng.integers(1, 4, (count, BOXES, 3)),
+        placed_masses=rng.uniform(1, 10, (count, BOXES)),
+        placed_position=rng.uniform(0, 5, (count, BOXES, 3)),
+        placed_quaternion=np.tile([1.0, 0.0, 0.0, 0.0], (count, BOXES, 1)),
+        num_placed=rng.integers(0, BOXES + 1, count),
+    )
+
+
+def assert_samples_equal(a: dataset.Samples, b: dataset.Samples) -> None:
+    assert len(a) == len(b)
+    for name in dataset.FIELDS:
+        left, right = getattr(a, name), getattr(b, name)
+        assert left.dtype.kind == right.dtype.kind, name
+        np.testing.assert_array_equal(left, right, err_msg=name)
+
+
+def folder_snapshot(path: str) -> dict[str, bytes]:
+    """Every file of a folder and its bytes."""
+    return {name: open(os.path.join(path, name), "rb").read() for name in sorted(os.listdir(path))}
+
+
+# -- storage -------------------------------------------------------------------------------------
+
+
+def test_round_trip_preserves_every_field_and_dtype(tmp_path):
+    samples = synthetic(5)
+    store = Dataset(str(tmp_path))
+    assert store.load() is None and len(store) == 0
+    assert store.append(samples, GRID_CONFIG, meta={"policy": "dbl"}) == len(samples)
+
+    reopened = Dataset(str(tmp_path))
+    loaded = reopened.load()
+    assert_samples_equal(loaded, samples)
+    for name in dataset.FIELDS:
+        expected = dataset.FIELD_DTYPES[name]
+        assert getattr(loaded, name).dtype.kind == "U" if expected == "U" else getattr(loaded, name).dtype == expected
+    index = json.load(open(tmp_path / "index.json"))
+    (entry,) = index["shards"]
+    assert entry["num_samples"] == len(samples) and entry["meta"] == {"policy": "dbl"}
+    assert index["grid"] == list(GRID) and index["max_boxes"] == BOXES and index["height_limit"] == 7
+    shard = tmp_path / entry["file"]
+    assert hashlib.sha256(shard.read_bytes()).hexdigest() == entry["sha256"]
+    with np.load(shard, allow_pickle=False) as archive:  # loadable without pickle
+        assert set(archive.files) == set(dataset.FIELDS) | {"sample_hash"}
+
+
+def test_appends_accumulate_and_deduplicate_across_appends(tmp_path):
+    first, second = synthetic(3, seed=1), synthetic(4, seed=2)
+    store = Dataset(str(tmp_path))
+    assert store.append(first) == len(first)
+    both = dataset.concatenate([first, second])
+    assert store.append(both) == len(second)  # the copies of `first` are skipped
+    assert store.append(first) == 0  # nothing new: no shard is written
+    assert len(store.shards) == 2 and len(os.listdir(tmp_path)) == 3
+    assert_samples_equal(Dataset(str(tmp_path)).load(), both)
+
+
+def test_duplicates_within_an_append_are_dropped():
+    samples = synthetic(3)
+    doubled = dataset.concatenate([samples, samples.take(np.array([4, 0]))])
+    kept = dataset.deduplicate(doubled)
+    assert_samples_equal(kept, samples)
+    # Identity ignores the label and metadata, and sees placed boxes beyond num_placed as padding.
+    changed = samples.take(np.array([0]))
+    changed = changed.replace(probability=1.0 - changed.probability, episode=changed.episode + 9)
+    n = int(changed.num_placed[0])
+    if n < BOXES:
+        changed = changed.replace(placed_corner=changed.placed_corner.copy())
+        changed.placed_corner[0, n:] += 1
+    assert dataset.sample_hashes(changed)[0] == dataset.sample_hashes(samples)[0]
+    moved = samples.take(np.array([0]))
+    moved = moved.replace(box_dims=moved.box_dims + 1)
+    assert dataset.sample_hashes(moved)[0] != dataset.sample_hashes(samples)[0]
+
+
+def test_crash_while_writing_a_shard_leaves_the_dataset_unchanged(tmp_path, monkeypatch):
+    store = Dataset(str(tmp_path))
+    store.append(synthetic(3, seed=1))
+    before = folder_snapshot(str(tmp_path))
+    real_fdopen = os.fdopen
+
+    class HalfWriter:
+        """A file that writes half of what it is given, then fails (a full disk, a crash)."""
+
+        def __init__(self, *args, **kwargs):
+            self.file = real_fdopen(*args, **kwargs)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.file.close()
+
+        def write(self, data):
+            self.file.write(data[: len(data) // 2])
+            self.file.flush()
+            raise OSError("simulated crash mid-write")
+
+    monkeypatch.setattr(palletjax_io.os, "fdopen", HalfWriter)
+    with pytest.raises(OSError, match="simulated crash"):
+        store.append(synthetic(2, seed=2))
+    monkeypatch.undo()
+    assert folder_snapshot(str(tmp_path)) == before  # no temporary file, no new shard, same index
+    assert_samples_equal(Dataset(str(tmp_path)).load(), synthetic(3, seed=1))
+
+
+def test_crash_between_shard_and_index_leaves_an_ignored_orphan(tmp_path, monkeypatch):
+    store = Dataset(str(tmp_path))
+    store.append(synthetic(3, seed=1))
+    index_before = (tmp_path / "index.json").read_bytes()
+    real_replace = os.replace
+    calls = []
+
+    def replace(source, target):
+        calls.append(target)
+        if str(target).endswith("index.json"):
+            raise KeyboardInterrupt  # killed after the shard landed, before the index did
+        return real_replace(source, target)
+
+    monkeypatch.setattr(palletjax_io.os, "replace", replace)
+    with pytest.raises(KeyboardInterrupt):
+        store.append(synthetic(2, seed=2))
+    monkeypatch.undo()
+    assert len(calls) == 2
+    assert (tmp_path / "index.json").read_bytes() == index_before
+    reopened = Dataset(str(tmp_path))
+    assert len(reopened.orphans()) == 1
+    assert_samples_equal(reopened.load(), synthetic(3, seed=1))
+    # A kill inside atomic_write_bytes can also leave a temporary file: it is ignored too.
+    (tmp_path / ".tmp-abandoned").write_bytes(b"half a shard")
+    assert_samples_equal(Dataset(str(tmp_path)).load(), synthetic(3, seed=1))
+    # The retried append succeeds (its shard name is taken by the orphan's identical bytes).
+    assert reopened.append(synthetic(2, seed=2)) == 4
+    expected = dataset.concatenate([synthetic(3, seed=1), synthetic(2, seed=2)])
+    assert_samples_equal(Dataset(str(tmp_path)).load(), expected)
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "delete"])
+def test_damaged_shard_is_reported_by_name(tmp_path, damage):
+    store = Dataset(str(tmp_path))
+    store.append(synthetic(2, seed=1))
+    store.append(synthetic(2, seed=2))
+    name = store.shards[1]["file"]
+    path = tmp_path / name
+    data = bytearray(path.read_bytes())
+    if damage == "flip":
+        data[len(data) // 2] ^= 0xFF
+        path.write_bytes(bytes(data))
+    elif damage == "truncate":
+        path.write_bytes(bytes(data[: len(data) // 3]))
+    else:
+        path.unlink()
+    with pytest.raises(DatasetError, match=name):
+        Dataset(str(tmp_path)).load()
+    with pytest.raises(DatasetError, match=name):  # appending onto a damaged dataset is refused too
+        Dataset(str(tmp_path)).append(synthetic(1, seed=3))
+
+
+def test_mismatched_samples_are_rejected(tmp_path):
+    store = Dataset(str(tmp_path))
+    store.append(synthetic(2), GRID_CONFIG)
+    with pytest.raises(ValueError, match="grid"):
+        store.append(synthetic(2, seed=4, grid=(7, 5)))
+    with pytest.raises(ValueError, match="height_limit"):
+        store.append(synthetic(2, seed=5), EnvConfig(6, 5, 9, box_sizes=((2, 2, 1),), box_counts=(4,)))
+
+
+def test_make_samples_names_the_bad_field():
+    fields = {name: getattr(synthetic(1), name) for name in dataset.FIELDS}
+    with pytest.raises(ValueError, match="probability"):
+        dataset.make_samples(**{**fields, "probability": np.zeros((2, 6, 4))})
+    with pytest.raises(ValueError, match="missing"):
+        dataset.make_samples(**{k: v for k, v in fields.items() if k != "seed"})
+
+
+# -- the split -----------------------------------------------------------------------------------
+
+
+def episode_keys(samples: dataset.Samples) -> set:
+    return set(zip(samples.source.tolist(), samples.iteration.tolist(), samples.seed.tolist(),
+                   samples.episode.tolist()))
+
+
+def test_split_is_by_episode_and_stable():
+    samples = dataset.concatenate(
+        [synthetic(30, per_episode=3, seed=1), synthetic(30, per_episode=3, seed=2, source="hm")])
+    train = dataset.split(samples, "train", 0.25)
+    validation = dataset.split(samples, "validation", 0.25)
+    assert len(train) + len(validation) == len(samples)
+    assert episode_keys(train).isdisjoint(episode_keys(validation))
+    assert 0.1 < len(episode_keys(validation)) / 60 < 0.4
+    # The same episode lands on the same side whatever the order or the company of its samples.
+    order = np.random.default_rng(0).permutation(len(samples))
+    assert episode_keys(dataset.split(samples.take(order), "validation", 0.25)) == episode_keys(validation)
+    alone = dataset.split(samples.take(np.arange(9)), "validation", 0.25)
+    assert episode_keys(alone) == episode_keys(validation) & episode_keys(samples.take(np.arange(9)))
+    # Every field of a sample (iteration, seed) keys it: the same episode number of another run moves.
+    fractions = dataset.episode_key_fraction(["dbl"] * 4, [0, 1, 0, 0], [0, 0, 1, 0], [5, 5, 5, 6])
+    assert len(set(fractions.tolist())) == 4 and np.all((0 <= fractions) & (fractions < 1))
+    with pytest.raises(ValueError, match="split"):
+        dataset.split(samples, "test")
+
+
+# -- collection ----------------------------------------------------------------------------------
+
+
+class FlatSupportLabeller:
+    """Stands in for physics.Labeller: 'probability' 1 where the whole footprint is supported, K = 1."""
+
+    def __init__(self, config: EnvConfig):
+        physics_config = PhysicsConfig()
+
+        def one(state, dims):
+            plan = plan_cells(state, dims, config, physics_config)
+            flat = geometry.footprint_sum(state.heightmap, dims, config) == dims[0] * dims[1] * plan.resting_height
+            feasible = geometry.geometric_feasible(plan.resting_height, dims, config)
+            return (flat & feasible).astype(jnp.float32), plan.simulate
+
+        self._label = jax.jit(jax.vmap(one))
+        self.calls = []
+
+    def label(self, key, states, dims, masses) -> Labels:
+        self.calls.append(len(dims))
+        count = len(dims)
+        size = 1 << max(0, (count - 1).bit_length())  # padded to a power of two: few compilations
+        pad = lambda leaf: jnp.concatenate([leaf, jnp.repeat(leaf[:1], size - count, axis=0)])
+        probability, simulate = self._label(jax.tree.map(pad, states), pad(jnp.asarray(dims)))
+        return Labels(probability[:count], probability[:count] >= 0.5, simulate[:count], 1)
+
+
+# Two sizes (one a cube, whose 6 orientations are one box), a buffer of 2, footprints at most 3 wide
+# so the shifted-view loops compile quickly.
+COLLECT_CONFIG = EnvConfig(pallet_length=6, pallet_width=6, height_limit=6, box_sizes=((3, 2, 1), (2, 2, 2)),
+                           box_counts=(4, 4), buffer_size=2)
+COLLECT_ENV = Palletization(COLLECT_CONFIG)
+COLLECT_POLICY = make_planner("random", COLLECT_CONFIG)
+COLLECT_LABELLER = FlatSupportLabeller(COLLECT_CONFIG)
+
+
+@pytest.fixture(scope="module")
+def collected():
+    done = []
+    samples = dataset.collect(jax.random.PRNGKey(3), COLLECT_ENV, COLLECT_POLICY, 12, COLLECT_LABELLER,
+                              source="random", iteration=2, seed=11, episodes_per_batch=4, states_per_episode=2,
+                              progress=done.append)
+    return samples, done
+
+
+def test_collect_samples_live_states_with_their_buffered_boxes(collected):
+    samples, done = collected
+    assert sum(done) == 12 and done == [8, 4]  # two batches: 8 states, then the remaining 4
+    assert len(samples) > 12
+    config = COLLECT_CONFIG
+    assert np.all(samples.source == "random") and np.all(samples.iteration == 2) and np.all(samples.seed == 11)
+    # Every sample has feasible cells, the label lives on them, and the geometric mask is the env's.
+    assert np.all(samples.geometric.reshape(len(samples), -1).any(axis=1))
+    assert not np.any(samples.probability[~samples.geometric])
+    for i in range(len(samples)):
+        expected = geometry.geometric_feasible(
+            geometry.resting_height(jnp.asarray(samples.heightmap[i]), jnp.asarray(samples.box_dims[i]), config),
+            jnp.asarray(samples.box_dims[i]), config)
+        np.testing.assert_array_equal(samples.geometric[i], np.asarray(expected))
+        n = int(samples.num_placed[i])
+        # The stored placed boxes rebuild the heightmap: enough state to relabel.
+        np.testing.assert_array_equal(
+            replay_heightmap(samples.placed_corner[i, :n], samples.placed_dims[i, :n], config), samples.heightmap[i])
+        assert n == samples.episode_step[i]  # a live state has placed one box per step
+    # Per state: distinct oriented boxes only, each a permutation of a box size.
+    states = {}
+    for i in range(len(samples)):
+        state = (int(samples.episode[i]), int(samples.episode_step[i]))
+        states.setdefault(state, []).append(tuple(samples.box_dims[i]))
+    assert len(states) == 12
+    sizes = {tuple(sorted(size)) for size in config.box_sizes}
+    for boxes in states.values():
+        assert len(boxes) == len(set(boxes))
+        assert all(tuple(sorted(box)) in sizes for box in boxes)
+    assert set(samples.episode.tolist()) <= set(range(8))  # two batches of 4 episodes
+    assert len(dataset.deduplicate(samples)) == len(samples)
+
+
+def test_collect_orientation_subset_and_relabel_state(collected):
+    samples = dataset.collect(jax.random.PRNGKey(3), COLLECT_ENV, COLLECT_POLICY, 5, COLLECT_LABELLER,
+                              orientations=(0,), episodes_per_batch=4, states_per_episode=2)
+    assert np.all(samples.orientation == 0)
+    # The first batch draws the same states as the full collection with the same key.
+    full, _ = collected
+    first = {(int(e), int(t)) for e, t in zip(full.episode, full.episode_step) if e < 4}
+    assert {(int(e), int(t)) for e, t in zip(samples.episode, samples.episode_step)} <= first
+    # states_from_samples rebuilds what the labeller reads: the same plan as at collection.
+    states = dataset.states_from_samples(full, COLLECT_CONFIG)
+    relabelled = COLLECT_LABELLER.label(None, states, full.box_dims, full.box_mass)
+    np.testing.assert_array_equal(np.asarray(relabelled.simulated), full.simulated)
+    np.testing.assert_array_equal(np.asarray(relabelled.probability), full.probability)
+
+
+def test_collect_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="num_states"):
+        dataset.collect(jax.random.PRNGKey(0), COLLECT_ENV, COLLECT_POLICY, 0, COLLECT_LABELLER)
+    with pytest.raises(ValueError, match="orientations"):
+        dataset.collect(jax.random.PRNGKey(0), COLLECT_ENV, COLLECT_POLICY, 1, COLLECT_LABELLER, orientations=(6,))
+
+
+@pytest.mark.timeout(300)
+def test_collect_command_labels_with_physics(tmp_path, capsys):
+    """The one MJX test: `palletjax collect` on a 12-inch pallet, 3 states, one orientation, K = 2."""
+    jax.config.update("jax_cpu_enable_async_dispatch", False)  # MJX batches on the CPU can deadlock with it
+    try:
+        argv = ["collect", "--policy", "dbl", "--states", "3", "--out", str(tmp_path / "data"), "--draws", "2",
+                "--max-free", "2", "--max-static", "2", "--settle-time", "0.2", "--orientations", "0",
+                "--episodes-per-batch", "2", "--states-per-episode", "2", "--pallet", "12", "12", "12",
+                "--box-counts", "1", "1", "1", "1", "1", "--seed", "4", "--json", str(tmp_path / "summary.json")]
+        assert main(argv) == 0
+    finally:
+        jax.config.update("jax_cpu_enable_async_dispatch", True)
+    out = capsys.readouterr().out
+    assert "stable" in out and "rollouts/s" in out
+    summary = json.load(open(tmp_path / "summary.json"))
+    samples = Dataset(str(tmp_path / "data")).load()
+    assert summary["written"] == len(samples) == summary["samples"] >= 1
+    assert np.all(samples.num_draws == 2) and np.all(samples.source == "dbl") and np.all(samples.orientation == 0)
+    # Probabilities are fractions of K = 2 draws; 0 off the mask; feasible cells decided without
+    # simulating (on the floor, on solid boxes) are 1.
+    assert set(np.unique(samples.probability).tolist()) <= {0.0, 0.5, 1.0}
+    assert not np.any(samples.probability[~samples.geometric])
+    decided = samples.geometric & ~samples.simulated
+    assert np.all(samples.probability[decided] == 1.0)
+    assert samples.simulated.any()  # some cells did go through MJX

@@ -1,0 +1,261 @@
+"""The U-Net mask: shapes, traced once, hand-computed loss and metrics, overfitting hand-built scenes,
+orbax checkpoints and resuming, and the `train-mask` command.
+
+Networks here are tiny (8-16 channels, an 8 x 8 grid) so each compiles in seconds on the CPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import os
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from palletjax import checkpoint, dataset, geometry, mask_model
+from palletjax.cli import main
+from palletjax.env import Palletization
+from palletjax.mask_model import MaskModel, MaskModelConfig, TrainConfig
+from palletjax.types import EnvConfig
+
+from conftest import assert_trees_equal
+
+SCENE_CONFIG = EnvConfig(pallet_length=8, pallet_width=8, height_limit=8, box_sizes=((3, 3, 2), (2, 2, 2), (3, 2, 2)),
+                         box_counts=(2, 2, 2))
+TINY_MODEL = MaskModelConfig(8, 8, 8, features=(16, 32))
+# Non-square, a buffer of 2, footprints at most 3 wide (quick to compile).
+BUFFER_CONFIG = EnvConfig(pallet_length=8, pallet_width=7, height_limit=9, box_sizes=((3, 2, 2), (2, 2, 1)),
+                          box_counts=(3, 3), buffer_size=2)
+
+
+def hand_built_scenes(count: int = 8, seed: int = 0) -> dataset.Samples:
+    """A 3x3x2 block on a floor; the box stable where the paper's support rule holds (a known pattern)."""
+    rng = np.random.default_rng(seed)
+    shapes = np.array([[3, 3, 2], [2, 2, 2], [3, 2, 2], [2, 3, 2]], np.int32)
+    heightmaps, boxes, probabilities, geometrics = [], [], [], []
+    for i in range(count):
+        heightmap = np.zeros((8, 8), np.int32)
+        x, y = rng.integers(0, 6, 2)
+        heightmap[x : x + 3, y : y + 3] = 2
+        dims = shapes[i % len(shapes)]
+        features = geometry.placement_features(jnp.asarray(heightmap), jnp.asarray(dims), SCENE_CONFIG)
+        probabilities.append(np.asarray(geometry.support_rule(features, jnp.asarray(dims)), np.float32))
+        heightmaps.append(heightmap), boxes.append(dims), geometrics.append(np.asarray(features.geometric))
+    zeros = np.zeros(count)
+    boxes_placed = SCENE_CONFIG.num_boxes
+    return dataset.make_samples(
+        heightmap=np.stack(heightmaps), box_dims=np.stack(boxes), box_mass=zeros + 1.0,
+        probability=np.stack(probabilities), num_draws=zeros + 1, geometric=np.stack(geometrics),
+        simulated=np.stack(geometrics), source=np.full(count, "hand"), iteration=zeros, seed=zeros + seed,
+        episode=np.arange(count), episode_step=zeros, slot=zeros, orientation=zeros,
+        placed_corner=np.zeros((count, boxes_placed, 3)), placed_dims=np.zeros((count, boxes_placed, 3)),
+        placed_masses=np.zeros((count, boxes_placed)), placed_position=np.zeros((count, boxes_placed, 3)),
+        placed_quaternion=np.tile([1.0, 0, 0, 0], (count, boxes_placed, 1)), num_placed=zeros,
+    )  # fmt: skip
+
+
+# -- the network ---------------------------------------------------------------------------------
+
+
+def test_shapes_on_the_paper_grid_and_the_buffer_mask():
+    config = MaskModelConfig.for_env(BUFFER_CONFIG, features=(8, 16, 32))
+    assert config.padded_shape == (8, 8) and MaskModelConfig(features=(8, 16, 32)).padded_shape == (28, 28)
+    model = MaskModel(config)
+    params = model.init(jax.random.PRNGKey(0))
+    heightmaps = jnp.zeros((3, 8, 7), jnp.int32)
+    boxes = jnp.array([[3, 2, 2], [2, 2, 1], [1, 2, 3]], jnp.int32)
+    assert model.inputs(heightmaps, boxes).shape == (3, 8, 8, 4)
+    logits = model.logits(params, heightmaps, boxes)
+    assert logits.shape == (3, 8, 7) and logits.dtype == jnp.float32
+    probability = model.predict(params, heightmaps, boxes)
+    assert np.all((probability >= 0) & (probability <= 1))
+
+    env = Palletization(BUFFER_CONFIG)
+    _, timestep = jax.jit(env.reset)(jax.random.PRNGKey(1))
+    observation = timestep.observation
+    mask = jax.jit(model.buffer_mask)(params, observation, 0.0)  # threshold 0: every geometric cell
+    assert mask.shape == (2, 6, 8, 7) and mask.dtype == jnp.bool_
+    np.testing.assert_array_equal(mask, observation.geometric_mask)
+    assert not np.any(jax.jit(model.buffer_mask)(params, observation, 1.01))
+    # Orientation o of slot n is the network on that oriented box.
+    probability = model.buffer_probability(params, observation)
+    oriented = geometry.all_orientations(observation.buffer_dims)
+    direct = model.predict(params, observation.heightmap[None], oriented[1, 4][None])[0]
+    np.testing.assert_allclose(probability[1, 4], direct, rtol=1e-5, atol=1e-6)
+
+
+def test_input_planes_are_normalised():
+    model = MaskModel(MaskModelConfig(6, 5, 10, features=(8, 8)))
+    heightmap = jnp.arange(30, dtype=jnp.int32).reshape(1, 6, 5) % 10
+    planes = model.inputs(heightmap, jnp.array([[3, 2, 5]]))
+    assert planes.shape == (1, 6, 6, 4)
+    np.testing.assert_allclose(planes[0, :6, :5, 0], heightmap[0] / 10)
+    np.testing.assert_allclose(planes[0, :, 5, 0], 1.0)  # the padding reads as a wall at H
+    np.testing.assert_allclose(planes[0, 2, 3, 1:], [3 / 6, 2 / 5, 5 / 10])
+
+
+def test_predict_and_buffer_mask_trace_once_and_are_deterministic():
+    model = MaskModel(TINY_MODEL)
+    params = model.init(jax.random.PRNGKey(0))
+    assert_trees_equal(params, model.init(jax.random.PRNGKey(0)))
+    predict = jax.jit(chex.assert_max_traces(model.predict, n=1))
+    rng = np.random.default_rng(0)
+    first = None
+    for _ in range(3):
+        heightmaps = jnp.asarray(rng.integers(0, 6, (4, 8, 8)), jnp.int32)
+        boxes = jnp.asarray(rng.integers(1, 4, (4, 3)), jnp.int32)
+        out = predict(params, heightmaps, boxes)
+        first = (heightmaps, boxes, out) if first is None else first
+    np.testing.assert_array_equal(predict(params, first[0], first[1]), first[2])
+    buffer_mask = jax.jit(chex.assert_max_traces(model.buffer_mask, n=1))
+    reset = jax.jit(Palletization(SCENE_CONFIG).reset)
+    for seed in range(2):
+        _, timestep = reset(jax.random.PRNGKey(seed))
+        buffer_mask(params, timestep.observation, 0.5)
+        buffer_mask(params, timestep.observation, 0.7)  # a traced threshold: no retrace
+
+
+# -- loss and metrics ------------------------------------------------------------------------------
+
+
+def test_masked_bce_hand_computed():
+    logits = jnp.array([[0.0, 0.0, 50.0]])
+    target = jnp.array([[1.0, 0.25, 0.0]])
+    mask = jnp.array([[True, True, False]])  # the third cell (a huge loss) is off the mask
+    np.testing.assert_allclose(mask_model.masked_bce(logits, target, mask), np.log(2.0), rtol=1e-6)
+    # Weight 3 on the stable term: cell 0 costs 3 log 2, cell 1 costs (3 * 0.25 + 0.75) log 2.
+    np.testing.assert_allclose(mask_model.masked_bce(logits, target, mask, 3.0), (3 + 1.5) / 2 * np.log(2.0), rtol=1e-6)
+    np.testing.assert_allclose(
+        mask_model.masked_bce(jnp.array([2.0]), jnp.array([1.0]), jnp.array([True])), np.log1p(np.exp(-2.0)), rtol=1e-6)
+    assert float(mask_model.masked_bce(logits, target, jnp.zeros_like(mask))) == 0.0
+
+
+def test_metrics_hand_computed():
+    # Cells: TP, TP, FP, FN, TN, TN, and two off the mask (which would all be false-stable).
+    predicted = jnp.array([0.95, 0.65, 0.75, 0.25, 0.15, 0.35, 0.9, 0.9])
+    target = jnp.array([1.0, 0.5, 0.0, 1.0, 0.0, 0.25, 0.0, 0.0])
+    mask = jnp.array([True] * 6 + [False] * 2)
+    counts = jax.jit(mask_model.metric_counts)
+    metrics = mask_model.finalize_metrics(counts(predicted, target, mask))
+    assert metrics["cells"] == 6
+    assert metrics["iou"] == pytest.approx(2 / 4)
+    assert metrics["precision"] == pytest.approx(2 / 3)
+    assert metrics["recall"] == pytest.approx(2 / 3)
+    assert metrics["false_stable_rate"] == pytest.approx(1 / 3)  # FP / (FP + TN)
+    # Bins (mid-bin values, clear of float edges): 0.95 -> 9 (target 1), 0.65 -> 6 (0.5), 0.75 -> 7 (0),
+    # 0.25 -> 2 (1), 0.15 -> 1 (0), 0.35 -> 3 (0.25); one cell each, so ECE is the mean gap.
+    expected_ece = (0.05 + 0.15 + 0.75 + 0.75 + 0.15 + 0.1) / 6
+    assert metrics["ece"] == pytest.approx(expected_ece, abs=1e-6)
+    curve = metrics["reliability"]
+    assert curve["count"] == [0, 1, 1, 1, 0, 0, 1, 1, 0, 1]
+    assert curve["mean_target"][7] == pytest.approx(0.0) and curve["mean_predicted"][0] is None
+    # Counts add across batches: two halves give the same metrics as the whole.
+    halves = mask_model.add_counts(
+        counts(predicted[:4], target[:4], mask[:4]),
+        counts(predicted[4:], target[4:], mask[4:]),
+    )
+    assert mask_model.finalize_metrics(halves)["ece"] == pytest.approx(metrics["ece"])
+    # A perfectly calibrated, perfectly separated prediction.
+    perfect = mask_model.finalize_metrics(counts(target, target, mask))
+    assert perfect["iou"] == 1.0 and perfect["false_stable_rate"] == 0.0 and perfect["ece"] == pytest.approx(0.0)
+
+
+# -- training ------------------------------------------------------------------------------------
+
+
+def test_overfits_hand_built_scenes_to_iou_one():
+    scenes = hand_built_scenes(8)
+    assert 0.2 < scenes.probability[scenes.geometric].mean() < 0.9  # both classes present
+    model = MaskModel(TINY_MODEL)
+    config = TrainConfig(epochs=150, batch_size=8, learning_rate=1e-2, patience=25)
+    result = mask_model.train(model, scenes, scenes, config, progress=False, log=None)
+    final = mask_model.evaluate(model, result.params, scenes)
+    assert final["iou"] == 1.0 and final["false_stable_rate"] == 0.0, result.history[-1]
+    assert result.history[0]["validation/iou"] < 1.0
+    assert result.step == len(result.history)  # one batch an epoch
+
+
+def test_checkpoint_round_trip(tmp_path):
+    model = MaskModel(TINY_MODEL)
+    params = model.init(jax.random.PRNGKey(1))
+    optimizer = optax.adam(1e-3)
+    opt_state = optimizer.init(params)
+    grads = jax.tree.map(jnp.ones_like, params)
+    _, opt_state = optimizer.update(grads, opt_state, params)  # a non-trivial optimiser state
+    state = {"params": params, "opt_state": opt_state, "step": 7}
+    config = {"model": TINY_MODEL.to_json(), "note": "round trip"}
+    checkpoint.save(str(tmp_path), 7, state, config)
+    template = {"params": model.init(jax.random.PRNGKey(2)), "opt_state": optimizer.init(params), "step": 0}
+    restored, restored_config = checkpoint.restore(str(tmp_path), template)
+    assert restored_config == config
+    assert jax.tree.structure(restored) == jax.tree.structure(state)
+    assert_trees_equal(restored["params"], params)
+    assert_trees_equal(restored["opt_state"], opt_state)
+    assert int(restored["step"]) == 7
+    assert MaskModelConfig.from_json(restored_config["model"]) == TINY_MODEL
+    with checkpoint.Checkpointer(str(tmp_path / "empty")) as empty:
+        assert empty.latest_step() is None
+        with pytest.raises(FileNotFoundError):
+            empty.restore(template)
+
+
+def test_training_resumes_from_the_last_checkpoint(tmp_path):
+    scenes = hand_built_scenes(6, seed=1)
+    train, validation = scenes.take(np.arange(4)), scenes.take(np.arange(4, 6))
+    model = MaskModel(TINY_MODEL)
+    run = str(tmp_path / "run")
+    config = TrainConfig(epochs=3, batch_size=2, learning_rate=3e-3, patience=10)
+    # Killed after two epochs (a run with epochs=2 stands in for the kill), then resumed to three.
+    first = mask_model.train(model, train, validation, dataclasses.replace(config, epochs=2),
+                             checkpoint_dir=run, progress=False, log=None)
+    assert first.step == 4 and len(first.history) == 2
+    logged = []
+    resumed = mask_model.train(model, train, validation, config, checkpoint_dir=run, progress=False, log=logged.append)
+    assert "resumed" in logged[0] and "step 4" in logged[0]
+    assert resumed.step == 6 and [r["epoch"] for r in resumed.history] == [1, 2, 3]
+    assert resumed.history[:2] == first.history
+    # The same as an uninterrupted run: same shuffles, same optimiser state.
+    straight = mask_model.train(model, train, validation, config, progress=False, log=None)
+    chex.assert_trees_all_close(resumed.params, straight.params, rtol=1e-5, atol=1e-6)
+    loaded_model, loaded_params, saved = mask_model.load_trained(run)
+    assert loaded_model.config == TINY_MODEL and saved["epoch"] == 3
+    assert_trees_equal(loaded_params, resumed.params)
+    # Nothing left to do: a further call neither trains nor changes the step.
+    again = mask_model.train(model, train, validation, config, checkpoint_dir=run, progress=False, log=None)
+    assert again.step == 6 and len(again.history) == 3
+
+
+def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
+    scenes = hand_built_scenes(8, seed=2)
+    scenes = scenes.replace(episode=np.arange(8) * 7)  # spread the episodes over both splits
+    data, run = str(tmp_path / "data"), str(tmp_path / "run")
+    dataset.Dataset(data).append(scenes, SCENE_CONFIG)
+    # The network, learning rate and batch size of the resume test: its compiled steps are reused.
+    argv = ["train-mask", "--data", data, "--out", run, "--epochs", "1", "--batch-size", "2", "--features", "16", "32",
+            "--lr", "3e-3", "--validation-fraction", "0.3"]
+    assert main(argv) == 0
+    report = json.load(open(os.path.join(run, "metrics.json")))
+    assert report["step"] >= 1 and len(report["history"]) == 1 and report["model"]["height_limit"] == 8
+    assert main([*argv[:5], "--epochs", "2", *argv[7:]]) == 0
+    out = capsys.readouterr().out
+    assert "resumed" in out
+    assert len(json.load(open(os.path.join(run, "metrics.json")))["history"]) == 2
+    assert main(["train-mask", "--data", data, "--out", run, "--lr", "0"]) == 2
+
+    # The measurement script runs on the result: every mask against both label kinds, JSON out.
+    spec = importlib.util.spec_from_file_location(
+        "mask_iou", os.path.join(os.path.dirname(__file__), "..", "experiments", "mask_iou.py"))
+    mask_iou = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mask_iou)
+    out = str(tmp_path / "mask_iou.json")
+    assert mask_iou.main(["--data", data, "--run", run, "--split", "all", "--out", out]) == 0
+    table = json.load(open(out))["table"]["all"]
+    assert set(table) == {"denoised", "single_draw"} and set(table["denoised"]) == {"support", "com", "learned"}
+    # The labels are the support rule itself: the support mask scores exactly 1 against them.
+    assert table["denoised"]["support"]["iou"] == 1.0 and table["denoised"]["support"]["false_stable_rate"] == 0.0
