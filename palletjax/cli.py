@@ -126,7 +126,7 @@ def collect(args: argparse.Namespace) -> int:
     # The CoM mask costs ~40 % of a step: built only when the policy or the judge reads it.
     env = Palletization(config, stability=args.stability, with_com_mask="com" in (args.mask, args.stability))
     planner = make_planner(args.policy, config, mask=args.mask)
-    labeller = Labeller(config, physics_config)
+    labeller = Labeller(config, physics_config, devices=args.devices)  # all visible devices by default
     store = dataset.Dataset(args.out)
     store.hashes()  # checks the index and every shard's checksum before any physics runs
     start = time.perf_counter()
@@ -245,6 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     collect_parser.add_argument("--states-per-episode", type=int, default=4,
                                 help="states drawn per episode of a batch, on average")
     collect_parser.add_argument("--json", default=None, help="write the summary here")
+    collect_parser.add_argument("--devices", type=int, default=None,
+                                help="accelerators to shard the labelling over (default: all visible)")
     _add_env_arguments(collect_parser)
     collect_parser.set_defaults(handler=collect)
 
