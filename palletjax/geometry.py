@@ -58,7 +58,7 @@ def placement_features(
       heightmap: (L, W) int32, inches.
       dims: (3,) int32 oriented (l, w, h), inches; traced.
       config: static sizes (L, W, H, K, com_margin).
-      with_com: compute the centre-of-mass hull test (about 40 % of the cost); if False,
+      with_com: compute the centre-of-mass hull test (most of the cost); if False,
         `com_inside` and `com_slack` are None.
     Returns:
       PlacementFeatures of (L, W) arrays; values where the box leaves the pallet are meaningless
@@ -69,28 +69,30 @@ def placement_features(
     length, width = dims[0], dims[1]
     padded = _pad(heightmap, config)  # (L+K-1, W+K-1)
 
-    def view(i: int, j: int) -> jax.Array:
-        """(L, W) heights at offset (i, j) from every corner cell."""
-        return padded[i : i + size_x, j : j + size_y]
-
-    resting = resting_height(heightmap, dims, config)
-
-    support_count = jnp.zeros((size_x, size_y), jnp.int32)
-    # Per footprint row i: the first and last supported column (K = none / -1 = none).
-    row_first, row_last = [], []
+    # Separable, 2K shifted views instead of K^2: along y, each row's max over the footprint width,
+    # how many cells reach it and where the first and last of them are; then along x, the resting
+    # height is the max of the row maxima, and a row holds supported cells iff its max reaches it.
+    row_max = jnp.full((size_x + k - 1, size_y), -1, jnp.int32)
+    row_count = jnp.zeros((size_x + k - 1, size_y), jnp.int32)
+    row_first = jnp.full((size_x + k - 1, size_y), k, jnp.int32)
+    row_last = jnp.full((size_x + k - 1, size_y), -1, jnp.int32)
+    for j in range(k):
+        heights = padded[:, j : j + size_y]
+        higher = (j < width) & (heights > row_max)
+        level = (j < width) & (heights == row_max)
+        row_count = jnp.where(higher, 1, jnp.where(level, row_count + 1, row_count))
+        row_first = jnp.where(higher, j, row_first)
+        row_last = jnp.where(higher | level, j, row_last)
+        row_max = jnp.where(higher, heights, row_max)
+    resting = jnp.zeros((size_x, size_y), jnp.int32)
     for i in range(k):
-        first = jnp.full((size_x, size_y), k, jnp.int32)
-        last = jnp.full((size_x, size_y), -1, jnp.int32)
-        for j in range(k):
-            inside = (i < length) & (j < width)
-            heights = view(i, j)
-            supported = inside & (heights == resting)
-            support_count += supported.astype(jnp.int32)
-            if with_com:
-                first = jnp.where(supported, jnp.minimum(first, j), first)
-                last = jnp.where(supported, j, last)
-        row_first.append(first)
-        row_last.append(last)
+        resting = jnp.where(i < length, jnp.maximum(resting, row_max[i : i + size_x]), resting)
+    support_count = jnp.zeros((size_x, size_y), jnp.int32)
+    row_supported = []  # per footprint row i: (L, W) bool, some cell of the row is at the resting height
+    for i in range(k):
+        supported = (i < length) & (row_max[i : i + size_x] == resting)
+        support_count += jnp.where(supported, row_count[i : i + size_x], 0)
+        row_supported.append(supported)
 
     corner_count = jnp.zeros((size_x, size_y), jnp.int32)
     for corner_x in (0, length - 1):
@@ -108,10 +110,10 @@ def placement_features(
     for a, b in HULL_DIRECTIONS if with_com else ():
         reach = jnp.full((size_x, size_y), -jnp.inf, jnp.float32)
         for i in range(k):
-            has_support = row_last[i] >= 0
-            best_column = jnp.maximum(b * (row_first[i] + 0.5), b * (row_last[i] + 0.5))
+            first, last = row_first[i : i + size_x], row_last[i : i + size_x]
+            best_column = jnp.maximum(b * (first + 0.5), b * (last + 0.5))
             value = a * (i + 0.5) + best_column
-            reach = jnp.where(has_support, jnp.maximum(reach, value), reach)
+            reach = jnp.where(row_supported[i], jnp.maximum(reach, value), reach)
         slack = reach + 0.5 * (abs(a) + abs(b)) - (a * centre_x + b * centre_y)
         com_slack = jnp.minimum(com_slack, slack / float(np.hypot(a, b)))
     com_inside = com_slack > config.com_margin + 1e-6 if with_com else None
