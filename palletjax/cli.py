@@ -115,6 +115,11 @@ def collect(args: argparse.Namespace) -> int:
     import jax
     from tqdm import tqdm
 
+    if args.distributed:
+        # Several hosts: the cluster (SLURM, Open MPI, or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
+        # JAX_PROCESS_ID) names the coordinator; every process then runs the same collection.
+        jax.distributed.initialize()
+
     from palletjax import dataset
     from palletjax.env import Palletization
     from palletjax.heuristics import make_planner
@@ -247,6 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     collect_parser.add_argument("--json", default=None, help="write the summary here")
     collect_parser.add_argument("--devices", type=int, default=None,
                                 help="accelerators to shard the labelling over (default: all visible)")
+    collect_parser.add_argument("--distributed", action="store_true",
+                                help="call jax.distributed.initialize() first: one process per host")
     _add_env_arguments(collect_parser)
     collect_parser.set_defaults(handler=collect)
 
