@@ -58,6 +58,9 @@ def support_judge(key, candidate, placement, features) -> Judgement:
     )
 
 
+support_judge.needs_com = False  # reads the support count only
+
+
 def com_judge(key, candidate, placement, features) -> Judgement:
     """Stable iff the box centre lies inside its support hull (the PCT / GOPT check); poses nominal."""
     del key
@@ -230,8 +233,8 @@ class Palletization:
         queue_index = state.buffer_index[slot]
         size_index = state.queue_sizes[queue_index]
         dims = geometry.oriented_dims(box_size_table(config)[size_index], orientation)
-        # The hull test only where a judge may read it (the com judge, or one of the user's own).
-        needs_com = self.judge is not support_judge
+        # The hull test only where a judge may read it: a judge says `needs_com = False` to skip it.
+        needs_com = getattr(self.judge, "needs_com", True)
         features = geometry.placement_features(state.heightmap, dims, config, with_com=needs_com)
         resting = features.resting_height[x, y]
         feasible = in_range & state.buffer_valid[slot] & features.geometric[x, y] & ~state.done

@@ -46,6 +46,10 @@ class PhysicsConfig:
     line_search_iterations: int = 8
     friction: float = 0.5  # sliding friction coefficient, cardboard on cardboard and on the pallet
     max_free: int = 4  # F: the new box plus at most F-1 carriers simulated free
+    free_tiers: tuple[int, ...] = (1, 2)  # smaller scene sizes (free bodies) a cell is routed to if it fits
+    # Solid carriers (`solid_boxes`) as static instead of free: measured on a tower-and-overhang scene,
+    # off the knife edge it agreed with C as well (100 %), on it worse (78 % vs 96 %): off by default.
+    solid_carriers_static: bool = False
     max_static: int = 8  # S: static neighbours
     neighbour_gap: float = 1.0  # in; boxes farther than this from every free box are left out
     drop_height: float = 0.02  # in; the new box starts this far above its resting height
@@ -74,10 +78,23 @@ class PhysicsConfig:
             "hard_threshold": (1e-6, 1.0),
             "max_rollouts_per_call": (1, 10_000_000),
         }
+        integers = ("solver_iterations", "line_search_iterations", "max_free", "max_static", "num_draws",
+                    "max_rollouts_per_call")
         for name, (low, high) in checks.items():
             value = getattr(self, name)
+            if name in integers and (not isinstance(value, (int, np.integer)) or isinstance(value, bool)):
+                raise ValueError(f"PhysicsConfig.{name} must be an integer in {low}..{high}, got {value!r}")
+            if not isinstance(value, (int, float, np.integer, np.floating)) or isinstance(value, bool):
+                raise ValueError(f"PhysicsConfig.{name} must be a number in {low}..{high}, got {value!r}")
             if not (low <= value <= high):
                 raise ValueError(f"PhysicsConfig.{name} must be in {low}..{high}, got {value!r}")
+        if any(not (1 <= tier <= self.max_free) for tier in self.free_tiers):
+            raise ValueError(f"PhysicsConfig.free_tiers must lie in 1..max_free={self.max_free}, got {self.free_tiers!r}")
+
+    @property
+    def scene_sizes(self) -> tuple[int, ...]:
+        """The free-body counts of the compiled scenes, ascending; the last is max_free."""
+        return tuple(sorted(set(self.free_tiers) - {self.max_free})) + (self.max_free,)
 
     @property
     def num_steps(self) -> int:
@@ -197,6 +214,16 @@ def carriers(state: EnvState, corner: jax.Array, dims: jax.Array, config: EnvCon
     return closure
 
 
+def free_candidates(
+    state: EnvState, corner: jax.Array, dims: jax.Array, env_config: EnvConfig, config: PhysicsConfig
+) -> jax.Array:
+    """(B,) bool: the carriers that may move; solid ones (whole base on solid boxes) stay static."""
+    carried = carriers(state, corner, dims, env_config)
+    if config.solid_carriers_static:
+        carried = carried & ~solid_boxes(state, env_config)
+    return carried
+
+
 def _top(score: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
     """The k best of (B,) scores: (k,) bool used (score finite) and (k,) int32 index, any k >= 0."""
     padded = jnp.concatenate([score, jnp.full((max(0, k - score.shape[0]),), -jnp.inf)])
@@ -227,7 +254,7 @@ def local_scene(
     hi = lo + state.placed_dims.astype(jnp.float32)
     bottom = lo[:, 2]
 
-    carried = carriers(state, corner, dims, env_config)
+    carried = free_candidates(state, corner, dims, env_config, config)
     # Free: the highest carriers (they move first when the new box pushes); ties by index.
     free_score = jnp.where(carried, bottom * num_boxes + jnp.arange(num_boxes), -jnp.inf)
     free_used, free_pick = _top(free_score, num_free - 1)
@@ -468,14 +495,28 @@ def _cell_rollouts(
         resting = geometry.resting_height(state.heightmap, box, env_config)[x, y]
         corner = jnp.stack([x, y, resting])
         noise = cell_noise(key, pair_index, cell_index, config.num_draws, params)
+        # Which boxes are free or static does not depend on the draw: select once per cell, then
+        # shift and turn only the new box (free slot 0) per draw, exactly as local_scene would.
+        nominal = local_scene(state, corner, box, masses[pair_index], Noise(0.0, 0.0, 0.0), env_config, config)
 
         def draw(dx, dy, yaw):
-            scene = local_scene(state, corner, box, masses[pair_index], Noise(dx, dy, yaw), env_config, config)
+            scene = nominal.replace(
+                free_position=nominal.free_position.at[0].add(jnp.stack([dx, dy, jnp.zeros_like(dx)])),
+                free_quaternion=nominal.free_quaternion.at[0].set(yaw_quaternion(yaw)),
+            )
             return simulate(scene, config).stable
 
         return jax.vmap(draw)(noise.dx, noise.dy, noise.yaw)
 
     return jax.vmap(one)(pair, cell)
+
+
+def _free_needed(state: EnvState, dims: jax.Array, cell: jax.Array, env_config: EnvConfig, config: PhysicsConfig):
+    """() int32: free bodies the scene of a flat cell needs (the new box and its movable carriers)."""
+    x, y = cell // env_config.pallet_width, cell % env_config.pallet_width
+    resting = geometry.resting_height(state.heightmap, dims, env_config)[x, y]
+    corner = jnp.stack([x, y, resting])
+    return 1 + jnp.sum(free_candidates(state, corner, dims, env_config, config)).astype(jnp.int32)
 
 
 class Labels(NamedTuple):
@@ -511,11 +552,20 @@ class Labeller:
         self._cells_sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec("cells"))
         self._replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
         self._plan = jax.jit(jax.vmap(lambda s, d: plan_cells(s, d, env_config, config)))
-        # PhysicsParams is an argument, not a constant: new noise scales reuse the compiled rollouts.
-        self._rollouts = jax.jit(
-            lambda key, states, dims, masses, pair, cell, params: _cell_rollouts(
-                key, states, dims, masses, pair, cell, env_config, config, params
+        # One compiled rollout per scene size; PhysicsParams is an argument, not a constant, so new
+        # noise scales reuse them. Each cell goes to the smallest scene that holds its free carriers.
+        self._rollouts = {
+            size: jax.jit(
+                functools.partial(
+                    _cell_rollouts, env_config=env_config, config=dataclasses.replace(config, max_free=size, free_tiers=())
+                )
             )
+            for size in config.scene_sizes
+        }
+        self._free_needed = jax.jit(
+            lambda states, dims, pair, cell: jax.vmap(
+                lambda p, c: _free_needed(jax.tree.map(lambda leaf: leaf[p], states), dims[p], c, env_config, config)
+            )(pair, cell)
         )
 
     def label(self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array) -> Labels:
@@ -547,13 +597,29 @@ class Labeller:
         self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array, pair: np.ndarray, cell: np.ndarray
     ) -> np.ndarray:
         """Simulate the given (pair index, flat cell) list: (M,) each -> (M, K) bool stable, in chunks."""
-        num_cells = len(pair)
-        num_devices = self.mesh.size
-        chunk = max(1, self.config.max_rollouts_per_call // self.config.num_draws)
+        pair, cell = np.asarray(pair, np.int32), np.asarray(cell, np.int32)
         key, states, dims, masses, params = jax.tree.map(
             lambda leaf: self._put_any(leaf, self._replicated),
             (key, states, dims, masses, jax.tree.map(jnp.float32, self.params)),
         )
+        stable = np.zeros((len(pair), self.config.num_draws), bool)
+        sizes = self.config.scene_sizes
+        if len(sizes) > 1 and len(pair):
+            needed = np.asarray(self._free_needed(states, dims, jnp.asarray(pair), jnp.asarray(cell)))
+            tier = np.searchsorted(np.asarray(sizes), np.minimum(needed, sizes[-1]))
+        else:
+            tier = np.zeros(len(pair), np.int64)
+        for index, size in enumerate(sizes):
+            rows = np.nonzero(tier == index)[0]
+            if len(rows):
+                stable[rows] = self._rollout_chunks(size, key, states, dims, masses, params, pair[rows], cell[rows])
+        return stable
+
+    def _rollout_chunks(self, free_bodies, key, states, dims, masses, params, pair, cell) -> np.ndarray:
+        """Cells through the scene of `free_bodies` free boxes, in chunks sharded over the devices."""
+        num_cells = len(pair)
+        num_devices = self.mesh.size
+        chunk = max(1, self.config.max_rollouts_per_call // self.config.num_draws)
         results = [np.zeros((0, self.config.num_draws), bool)]
         for begin in range(0, num_cells, chunk):
             size = min(chunk, num_cells - begin)
@@ -563,10 +629,10 @@ class Labeller:
             cell_chunk = np.zeros(padded, np.int32)
             pair_chunk[:size] = pair[begin : begin + size]
             cell_chunk[:size] = cell[begin : begin + size]
-            stable = self._rollouts(
+            stable = self._rollouts[free_bodies](
                 key, states, dims, masses,
                 self._put(pair_chunk, self._cells_sharding), self._put(cell_chunk, self._cells_sharding),
-                params,
+                params=params,
             )
             results.append(_gather(stable)[:size])
         return np.concatenate(results)
@@ -623,6 +689,8 @@ def label_placements(
 
 class PhysicsJudge:
     """A StabilityJudge that settles the chosen placement once in MJX and writes poses back."""
+
+    needs_com = False  # the placement's analytic features are not read
 
     def __init__(self, env_config: EnvConfig, config: PhysicsConfig = PhysicsConfig(), params: PhysicsParams = PhysicsParams()):
         self.env_config = env_config

@@ -50,7 +50,8 @@ ENV = EnvConfig(
 # Small local scenes, floor cells simulated too: a brick grid has at most 7 x 9 = 63 cells to
 # simulate, so with K = 2 and 64 rollouts a call every chunk is 32 cells (one compiled shape).
 CONFIG = PhysicsConfig(
-    max_free=3, max_static=2, settle_time=0.4, num_draws=2, skip_floor=False, max_rollouts_per_call=64
+    max_free=3, max_static=2, settle_time=0.4, num_draws=2, skip_floor=False, max_rollouts_per_call=64,
+    free_tiers=(),  # one scene size: one compile per labeller (the tiers have a test of their own)
 )
 LONG_CONFIG = dataclasses.replace(CONFIG, settle_time=2 * CONFIG.settle_time)
 NOISY = PhysicsParams()  # the paper's 0.05 in, 5 deg
@@ -409,6 +410,10 @@ def test_cells_decided_without_simulation():
         ("num_draws", 0),
         ("hard_threshold", 1.5),
         ("max_rollouts_per_call", 0),
+        ("max_free", 2.5),
+        ("num_draws", "4"),
+        ("max_free", True),
+        ("free_tiers", (5,)),
     ],
 )
 def test_bad_physics_config_names_the_field(field, value):
@@ -477,3 +482,21 @@ def test_physics_stability_by_name_constructs():
     env = Palletization(ENV, stability="physics")
     assert isinstance(env.judge, PhysicsJudge)
     assert env.judge.config == PhysicsConfig() and env.judge.env_config == ENV
+
+
+def test_scene_tiers_label_as_one_scene_size_does():
+    """Cells routed to smaller scenes (fewer free slots) get the labels of the full-size scene."""
+    tower = build((CUBE, 5, 5, TOWER_MASS))
+    states = jax.tree.map(lambda leaf: jnp.asarray(leaf)[None], tower)
+    dims, masses = jnp.asarray([[4, 4, 4]]), jnp.asarray([BRICK_MASS])  # small enough to fit beside it
+    one_size = PhysicsConfig(max_free=2, max_static=1, settle_time=0.3, num_draws=1, skip_floor=False,
+                             free_tiers=(), max_rollouts_per_call=16)
+    tiered = dataclasses.replace(one_size, free_tiers=(1,))
+    cells = np.array([[0, 0], [12, 0], [6, 6], [2, 6], [4, 6]])  # floor, floor, on the tower, overhangs
+    pair, flat = np.zeros(len(cells), np.int32), cells[:, 0] * ENV.pallet_width + cells[:, 1]
+    labeller = physics.Labeller(ENV, tiered, QUIET)
+    needed = np.asarray(labeller._free_needed(states, dims, jnp.asarray(pair), jnp.asarray(flat)))
+    assert set(needed.tolist()) == {1, 2}, needed  # both scene sizes are used
+    expected = physics.Labeller(ENV, one_size, QUIET).rollout_cells(KEY, states, dims, masses, pair, flat)
+    np.testing.assert_array_equal(labeller.rollout_cells(KEY, states, dims, masses, pair, flat), expected)
+    assert expected.any() and not expected.all()
