@@ -109,6 +109,13 @@ class PhysicsParams:
     noise_xy_std: jax.Array | float = 0.05  # in, per axis, on the placed box's centre
     noise_yaw_std: jax.Array | float = 5.0  # deg, about z
 
+    def validate(self) -> None:
+        """Raises ValueError for a noise scale outside 0..1 in / 0..45 deg (eager values only)."""
+        for name, high in (("noise_xy_std", 1.0), ("noise_yaw_std", 45.0)):
+            value = float(getattr(self, name))
+            if not (0.0 <= value <= high):  # NaN fails too
+                raise ValueError(f"PhysicsParams.{name} must be in 0..{high}, got {value}")
+
 
 class Noise(NamedTuple):
     """One placement-noise draw per rollout."""
@@ -542,6 +549,7 @@ class Labeller:
         params: PhysicsParams = PhysicsParams(),
         devices: int | None = None,
     ):
+        params.validate()
         available = jax.devices()
         if devices is not None and not (1 <= devices <= len(available)):
             raise ValueError(f"devices must be in 1..{len(available)} (the visible devices), got {devices}")
@@ -693,6 +701,7 @@ class PhysicsJudge:
     needs_com = False  # the placement's analytic features are not read
 
     def __init__(self, env_config: EnvConfig, config: PhysicsConfig = PhysicsConfig(), params: PhysicsParams = PhysicsParams()):
+        params.validate()
         self.env_config = env_config
         self.config = config
         self.params = params

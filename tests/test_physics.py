@@ -500,3 +500,11 @@ def test_scene_tiers_label_as_one_scene_size_does():
     expected = physics.Labeller(ENV, one_size, QUIET).rollout_cells(KEY, states, dims, masses, pair, flat)
     np.testing.assert_array_equal(labeller.rollout_cells(KEY, states, dims, masses, pair, flat), expected)
     assert expected.any() and not expected.all()
+
+
+@pytest.mark.parametrize("field, value", [("noise_xy_std", -0.1), ("noise_yaw_std", float("nan")), ("noise_yaw_std", 90.0)])
+def test_bad_physics_params_name_the_field(field, value):
+    with pytest.raises(ValueError, match=f"PhysicsParams.{field}"):
+        physics.Labeller(ENV, CONFIG, PhysicsParams(**{field: value}))
+    with pytest.raises(ValueError, match=f"PhysicsParams.{field}"):
+        PhysicsJudge(ENV, CONFIG, PhysicsParams(**{field: value}))
