@@ -322,14 +322,5 @@ class AutoReset:
         reset_key, key = jax.random.split(next_state.key)
         fresh = env.initial_state(reset_key, params)
         next_state = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, finished.replace(key=key))
-        observation = env.observe(next_state)
-        timestep = TimeStep(
-            observation=observation,
-            reward=reward,
-            discount=jnp.where(done, 0.0, 1.0).astype(jnp.float32),
-            done=done,
-            utilisation=(finished.placed_volume / env.config.max_volume).astype(jnp.float32),
-            num_placed=finished.num_placed,
-            placed_ok=placed_ok,
-        )
-        return next_state, timestep
+        # The finished episode's reward, done and utilisation, with the next episode's observation.
+        return next_state, env._timestep(finished, env.observe(next_state), reward, placed_ok)

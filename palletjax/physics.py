@@ -197,26 +197,34 @@ def _aabb_gap(lo_a: jax.Array, hi_a: jax.Array, lo_b: jax.Array, hi_b: jax.Array
     return jnp.max(jnp.maximum(lo_b - hi_a, lo_a - hi_b), axis=-1)
 
 
+def _stack_depth(config: EnvConfig) -> int:
+    """Most boxes one stack can hold: bounds the fixed-point loops over the carrying relation."""
+    return config.height_limit // max(1, min(min(size) for size in config.box_sizes)) + 1
+
+
+def _carrying(state: EnvState, config: EnvConfig) -> tuple[jax.Array, jax.Array]:
+    """carries[i, j] (B, B) bool: placed box j carries box i (top of j at bottom of i, bases overlap),
+    and area[i, j] (B, B) int32: the overlap of their footprints, square inches."""
+    lo, hi = state.placed_corner, state.placed_corner + state.placed_dims
+    valid = jnp.arange(config.num_boxes) < state.num_placed
+    overlap = jnp.maximum(
+        0, jnp.minimum(hi[:, None, :2], hi[None, :, :2]) - jnp.maximum(lo[:, None, :2], lo[None, :, :2])
+    )
+    area = overlap[..., 0] * overlap[..., 1]
+    carries = valid[:, None] & valid[None, :] & (hi[None, :, 2] == lo[:, None, 2]) & (area > 0)
+    return carries, area
+
+
 def carriers(state: EnvState, corner: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
     """(B,) bool: placed boxes that carry a box at corner (3,) with dims (3,), directly or through others."""
     lo = state.placed_corner
     hi = state.placed_corner + state.placed_dims
     valid = jnp.arange(config.num_boxes) < state.num_placed
-
-    def overlap_xy(lo_a, hi_a, lo_b, hi_b):
-        return jnp.all((jnp.minimum(hi_a, hi_b) - jnp.maximum(lo_a, lo_b))[..., :2] > 0, axis=-1)
-
-    direct = valid & (hi[:, 2] == corner[2]) & overlap_xy(lo, hi, corner, corner + dims)
-    # carries[i, j]: box j carries box i.
-    carries = (
-        valid[:, None]
-        & valid[None, :]
-        & (hi[None, :, 2] == lo[:, None, 2])
-        & overlap_xy(lo[:, None], hi[:, None], lo[None, :], hi[None, :])
-    )
-    depth = config.height_limit // max(1, min(min(size) for size in config.box_sizes)) + 1
+    overlap = jnp.minimum(hi[:, :2], corner[:2] + dims[:2]) - jnp.maximum(lo[:, :2], corner[:2])
+    direct = valid & (hi[:, 2] == corner[2]) & jnp.all(overlap > 0, axis=-1)
+    carries, _ = _carrying(state, config)
     closure = direct
-    for _ in range(depth):
+    for _ in range(_stack_depth(config)):
         closure = closure | jnp.any(carries & closure[:, None], axis=0)
     return closure
 
@@ -436,19 +444,13 @@ def solid_boxes(state: EnvState, config: EnvConfig) -> jax.Array:
 
     Uses the nominal grid poses: a solid box has no overhang anywhere below it.
     """
-    lo, hi = state.placed_corner, state.placed_corner + state.placed_dims
     valid = jnp.arange(config.num_boxes) < state.num_placed
-    overlap = jnp.maximum(
-        0, jnp.minimum(hi[:, None, :2], hi[None, :, :2]) - jnp.maximum(lo[:, None, :2], lo[None, :, :2])
-    )
-    area = overlap[..., 0] * overlap[..., 1]  # (B, B) base of i over top of j
-    carries = valid[:, None] & valid[None, :] & (hi[None, :, 2] == lo[:, None, 2]) & (area > 0)
+    carries, area = _carrying(state, config)
     base_area = state.placed_dims[:, 0] * state.placed_dims[:, 1]
     full_base = jnp.sum(jnp.where(carries, area, 0), axis=1) == base_area
-    on_floor = lo[:, 2] == 0
-    depth = config.height_limit // max(1, min(min(size) for size in config.box_sizes)) + 1
+    on_floor = state.placed_corner[:, 2] == 0
     solid = valid & on_floor
-    for _ in range(depth):
+    for _ in range(_stack_depth(config)):
         carriers_solid = jnp.all(~carries | solid[None, :], axis=1)
         solid = valid & (on_floor | (full_base & carriers_solid))
     return solid
