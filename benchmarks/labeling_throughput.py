@@ -2,10 +2,13 @@
 
 States come from DBL rollouts (N=5, support judge) at 10, 30 and 50 boxes placed; each state is paired
 with its first buffered box in a random orientation. A labelled placement is one cell at K = 1 (a cell
-at K = 8 counts once, and its 8 rollouts are reported too). Two rates are given: all L x W cells
-(those decided without simulating included) and simulated cells only. The C reference labels a sample
-of the same cells with every box free (what the closest public work runs), one process per core,
-timed with warm workers. Compile time is measured apart (first call) from run time (second call).
+at K = 8 counts once, and its 8 rollouts are reported too). Three rates are given: all L x W cells,
+the geometrically feasible cells (both counting those decided without simulating, see
+`physics.plan_cells`), and simulated cells only. The C reference labels a sample of the simulated
+cells with every box free (what the closest public work runs, on every feasible cell), one process
+per core, timed with warm workers; the ratios are MJX simulated cells/s over C's, and `label()`'s
+feasible cells/s end to end over C's. Compile time is measured apart (first call) from run time
+(second call). The JSON is rewritten after every fill level, so a run cut short keeps what it measured.
 
     python benchmarks/labeling_throughput.py --out benchmarks/results/labeling.json
 """
@@ -23,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from palletjax import physics
+from palletjax import geometry, physics
 from palletjax.env import Palletization
 from palletjax.heuristics import make_planner
 from palletjax.io import atomic_write_json
@@ -78,6 +81,15 @@ def reference_rate(chosen, dims, masses, plan, env_config, config, params, worke
     return {"cells": count, "seconds": seconds, "cells_per_s": count / seconds, "workers": workers}
 
 
+def _memory(device, report) -> None:
+    """Peak device memory so far, into the report (None where the backend keeps no statistics)."""
+    try:
+        stats = device.memory_stats() or {}
+        report["peak_bytes_in_use"] = stats.get("peak_bytes_in_use")
+    except Exception as error:  # memory_stats is not implemented on every backend
+        report["peak_bytes_in_use"] = f"unavailable: {error}"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--fill-levels", type=int, nargs="+", default=[10, 30, 50])
@@ -90,7 +102,11 @@ def main(argv=None) -> int:
     parser.add_argument("--reference-cells", type=int, default=6, help="C reference cells per pair")
     parser.add_argument("--max-free", type=int, default=physics.PhysicsConfig.max_free)
     parser.add_argument("--max-static", type=int, default=physics.PhysicsConfig.max_static)
-    parser.add_argument("--out", default=None)
+    parser.add_argument("--settle-time", type=float, default=physics.PhysicsConfig.settle_time)
+    parser.add_argument("--contacts-per-free-body", type=int, default=physics.PhysicsConfig.contacts_per_free_body,
+                        help="MJX max_contact_points per free box (0: all contacts)")
+    parser.add_argument("--skip-reference", action="store_true", help="no C MuJoCo pool")
+    parser.add_argument("--out", default=None, help="JSON, rewritten after every fill level")
     args = parser.parse_args(argv)
 
     device = jax.devices()[0]
@@ -100,7 +116,8 @@ def main(argv=None) -> int:
     key = jax.random.key(0)
     states, fills = states_at_fill_levels(env, planner, key, args.episodes, tuple(args.fill_levels))
     params = physics.PhysicsParams()
-    base = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static)
+    base = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, settle_time=args.settle_time,
+                                 contacts_per_free_body=args.contacts_per_free_body)
     rows = []
     report = {"device": device.device_kind, "platform": device.platform, "jax": jax.__version__,
               "physics_config": dataclasses.asdict(base), "env_config": dataclasses.asdict(env_config),
@@ -114,6 +131,10 @@ def main(argv=None) -> int:
             continue
         chosen, dims, masses, distinct = found
         total_cells = args.pairs * env_config.pallet_length * env_config.pallet_width
+        feasible = np.asarray(jax.vmap(
+            lambda h, d: geometry.geometric_feasible(geometry.resting_height(h, d, env_config), d, env_config)
+        )(chosen.heightmap, dims))
+        feasible_cells = int(feasible.sum())
         for chunk in args.chunks:
             for draws in args.draws:
                 if draws > 1 and chunk != max(args.chunks):
@@ -142,9 +163,13 @@ def main(argv=None) -> int:
                        "simulated_cells_per_s": simulated_per_s,
                        # All L x W cells of the pairs take `simulated` simulated cells at this rate.
                        "cells_per_s": total_cells * simulated_per_s / max(1, simulated),
+                       "feasible_cells": feasible_cells,
+                       "feasible_cells_per_s": feasible_cells * simulated_per_s / max(1, simulated),
+                       "simulated_fraction_of_feasible": simulated / max(1, feasible_cells),
                        "stable_fraction_simulated": float(np.mean(stable))}
                 rows.append(row)
                 print(f"fill {level:2d} batch {chunk:6d} K={draws}: {row['cells_per_s']:10.0f} cells/s "
+                      f"{row['feasible_cells_per_s']:9.0f} feasible/s "
                       f"{simulated_per_s:9.0f} simulated/s {rollouts_per_s:9.0f} rollouts/s "
                       f"(compile+first {first:.1f} s; {simulated} of {total_cells} cells need simulating)",
                       flush=True)
@@ -157,10 +182,12 @@ def main(argv=None) -> int:
         jax.block_until_ready(labels.probability)
         seconds = time.perf_counter() - start
         end_to_end = {"fill": level, "end_to_end": True, "draws": 1, "chunk": max(args.chunks),
-                      "cells": total_cells, "seconds": seconds, "cells_per_s": total_cells / seconds}
+                      "cells": total_cells, "seconds": seconds, "cells_per_s": total_cells / seconds,
+                      "feasible_cells": feasible_cells, "feasible_cells_per_s": feasible_cells / seconds}
         rows.append(end_to_end)
-        print(f"fill {level:2d} end to end label(): {end_to_end['cells_per_s']:10.0f} cells/s", flush=True)
-        if args.workers > 0 and args.reference_cells > 0:
+        print(f"fill {level:2d} end to end label(): {end_to_end['cells_per_s']:10.0f} cells/s "
+              f"{end_to_end['feasible_cells_per_s']:9.0f} feasible/s", flush=True)
+        if args.workers > 0 and args.reference_cells > 0 and not args.skip_reference:
             plan = labellers[next(iter(labellers))].plan(chosen, dims)
             ref = reference_rate(chosen, dims, masses, plan, env_config, base, params, args.workers,
                                  args.reference_cells, jax.random.key(3))
@@ -169,13 +196,15 @@ def main(argv=None) -> int:
                        if r.get("fill") == level and r["draws"] == 1 and not r.get("end_to_end"))
             ref["mjx_best_simulated_cells_per_s"] = best
             ref["speedup"] = best / ref["cells_per_s"]
+            # The pool labels every feasible cell by simulating it (no shortcuts): end to end against that.
+            ref["end_to_end_feasible_speedup"] = end_to_end["feasible_cells_per_s"] / ref["cells_per_s"]
             print(f"fill {level:2d} C MuJoCo pool ({args.workers} processes, all boxes free): "
-                  f"{ref['cells_per_s']:.0f} cells/s; MJX simulated cells / C = {ref['speedup']:.1f}x", flush=True)
-    try:
-        stats = device.memory_stats() or {}
-        report["peak_bytes_in_use"] = stats.get("peak_bytes_in_use")
-    except Exception as error:  # memory_stats is not implemented on every backend
-        report["peak_bytes_in_use"] = f"unavailable: {error}"
+                  f"{ref['cells_per_s']:.0f} cells/s; MJX simulated cells / C = {ref['speedup']:.1f}x; "
+                  f"label() feasible cells / C = {ref['end_to_end_feasible_speedup']:.1f}x", flush=True)
+        _memory(device, report)
+        if args.out:
+            atomic_write_json(args.out, report)
+    _memory(device, report)
     print(f"device {device.device_kind}; peak memory {report['peak_bytes_in_use']}")
     if args.out:
         atomic_write_json(args.out, report)

@@ -2,8 +2,9 @@
 
 States: rollouts of the random-feasible, DBL and HM planners (support judge) at several fill levels,
 each paired with its first buffered box in a random orientation. Cells: a sample of the cells MJX
-simulates, plus a few it decides stable without simulating (floor cells and cells fully supported
-on solid boxes: `skip_floor`, `skip_solid`), to check those shortcuts against the reference.
+simulates, plus a few of each kind it decides without simulating (`skip_floor`, `skip_solid`: stable;
+`skip_toppling`: unstable), to check those shortcuts against the reference. `--variant` adds MJX
+configurations (a shorter settle, a contact cap) scored against the same reference draws.
 Every cell gets K noise draws; the C reference replays exactly the draws MJX used, and a second C run
 uses fresh draws (the noise floor). Reported:
   (a) MJX vs C on the same draws, per draw, on and off the knife edge (box centre on the support-hull
@@ -15,6 +16,7 @@ uses fresh draws (the noise floor). Reported:
       denoised (P >= 0.5 over K draws): IoU of the stable class, precision, recall, false-stable rate.
 
     python experiments/physics_agreement.py --out experiments/results/physics_agreement.json
+    python experiments/physics_agreement.py --variant short:settle_time=0.3 --variant cap:contacts_per_free_body=24
 """
 
 from __future__ import annotations
@@ -67,18 +69,37 @@ def probability_agreement(p_a: np.ndarray, p_b: np.ndarray) -> dict:
     }
 
 
+def parse_variant(text: str) -> tuple[str, dict]:
+    """'name:field=value,field=value' -> (name, PhysicsConfig overrides); values parsed as int/float/bool."""
+    name, _, body = text.partition(":")
+    fields = {f.name: f.type for f in dataclasses.fields(physics.PhysicsConfig)}
+    overrides = {}
+    for item in filter(None, body.split(",")):
+        field, _, value = item.partition("=")
+        if field not in fields:
+            raise SystemExit(f"--variant {text!r}: {field!r} is not a PhysicsConfig field ({', '.join(fields)})")
+        overrides[field] = {"True": True, "False": False}.get(value, None)
+        if overrides[field] is None:
+            overrides[field] = float(value) if any(c in value for c in ".e") else int(value)
+    if not name or not overrides:
+        raise SystemExit(f"--variant {text!r}: expected name:field=value[,field=value]")
+    return name, overrides
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=32, help="episodes per planner")
     parser.add_argument("--fill-levels", type=int, nargs="+", default=[5, 15, 30])
     parser.add_argument("--buffer", type=int, default=3)
     parser.add_argument("--cells", type=int, default=12, help="simulated cells sampled per pair")
-    parser.add_argument("--shortcut-cells", type=int, default=3,
-                        help="cells decided without simulating (floor, solid support) sampled per pair")
+    parser.add_argument("--shortcut-cells", type=int, default=2,
+                        help="cells decided without simulating sampled per pair and kind (floor, solid, toppling)")
     parser.add_argument("--draws", type=int, default=16, help="K noise draws per cell")
     parser.add_argument("--workers", type=int, default=os.cpu_count())
     parser.add_argument("--max-free", type=int, default=physics.PhysicsConfig.max_free)
     parser.add_argument("--max-static", type=int, default=physics.PhysicsConfig.max_static)
+    parser.add_argument("--variant", action="append", default=[], metavar="NAME:FIELD=VALUE,...",
+                        help="an extra MJX configuration scored against the same reference draws (repeatable)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
@@ -109,31 +130,51 @@ def main(argv=None) -> int:
     com = np.asarray(features.com_inside & features.geometric)
     slack = np.asarray(features.com_slack)
 
-    # Sample cells.
+    # Sample cells: simulated ones, and each kind decided without simulating.
     rng = np.random.default_rng(args.seed)
     simulate = np.asarray(plan.simulate)
-    shortcut = np.asarray(plan.decided > 0)  # decided stable without simulating: floor or solid support
+    feasible = np.asarray(features.geometric)
+    decided = np.asarray(plan.decided)
     on_floor = np.asarray(plan.resting_height == 0)
-    pair_list, cell_list, shortcut_flag = [], [], []
+    kinds = {  # (P, L, W) bool per kind; "simulated" first
+        "simulated": simulate,
+        "floor": feasible & ~simulate & (decided > 0) & on_floor,
+        "solid": feasible & ~simulate & (decided > 0) & ~on_floor,
+        "toppling": feasible & ~simulate & (decided == 0),
+    }
+    pair_list, cell_list, kind_list = [], [], []
     for p in range(num_pairs):
-        for mask, count, is_shortcut in ((simulate[p], args.cells, False), (shortcut[p], args.shortcut_cells, True)):
-            xs, ys = np.nonzero(mask)
+        for kind, mask in kinds.items():
+            xs, ys = np.nonzero(mask[p])
+            count = args.cells if kind == "simulated" else args.shortcut_cells
             pick = rng.choice(len(xs), size=min(count, len(xs)), replace=False) if len(xs) else []
             for i in pick:
                 pair_list.append(p)
                 cell_list.append(xs[i] * env_config.pallet_width + ys[i])
-                shortcut_flag.append(is_shortcut)
+                kind_list.append(kind)
     pair = np.asarray(pair_list, np.int32)
     cell = np.asarray(cell_list, np.int32)
-    is_shortcut = np.asarray(shortcut_flag)
+    kind = np.asarray(kind_list)
+    is_shortcut = kind != "simulated"
     x, y = cell // env_config.pallet_width, cell % env_config.pallet_width
-    print(f"{num_pairs} (state, box) pairs, {len(pair)} cells ({is_shortcut.sum()} decided without simulating), K={args.draws}", flush=True)
+    decided_fraction = {name: float(mask.sum() / max(1, feasible.sum())) for name, mask in kinds.items()}
+    print(f"{num_pairs} (state, box) pairs, {len(pair)} cells ({is_shortcut.sum()} decided without simulating), "
+          f"K={args.draws}; of all feasible cells: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in decided_fraction.items()),
+          flush=True)
 
     # MJX on every sampled cell (shortcut cells too, to check the shortcuts against MJX as well).
     run_key, fresh_key = jax.random.split(jax.random.fold_in(key, 7))
     start = time.perf_counter()
     mjx_stable = labeller.rollout_cells(run_key, states, dims, masses, pair, cell)  # (M, K)
     mjx_seconds = time.perf_counter() - start
+    variants = {}
+    for text in args.variant:
+        name, overrides = parse_variant(text)
+        variant_labeller = physics.Labeller(env_config, dataclasses.replace(config, **overrides), params)
+        variant_labeller.rollout_cells(run_key, states, dims, masses, pair[:1], cell[:1])  # compile
+        start = time.perf_counter()
+        stable = variant_labeller.rollout_cells(run_key, states, dims, masses, pair, cell)
+        variants[name] = (overrides, stable, time.perf_counter() - start)
 
     # C reference, same draws and fresh draws, one task per pair.
     host_states = jax.tree.map(np.asarray, states.replace(key=jax.random.key_data(states.key)))
@@ -177,13 +218,18 @@ def main(argv=None) -> int:
             "per_draw_agreement": float(np.mean(ref_fresh[sim] == ref_same[sim])),
             **probability_agreement(p_fresh[sim], p_ref[sim]),
         },
-        "shortcut_cells": {
-            name: {"cells": int(rows.sum()),
+        "decided_fraction_of_feasible": decided_fraction,
+        "shortcut_cells": {  # label 1 (floor, solid) or 0 (toppling) without simulating
+            name: {"cells": int(rows.sum()), "label": 0.0 if name == "toppling" else 1.0,
                    "reference_stable_fraction": float(p_ref[rows].mean()) if rows.any() else None,
-                   "reference_all_draws_stable": float(np.mean(ref_same[rows].all(1))) if rows.any() else None,
+                   "mean_abs_dp": float(np.mean(np.abs(p_ref[rows] - (0.0 if name == "toppling" else 1.0))))
+                   if rows.any() else None,
+                   "reference_agrees_all_draws": float(np.mean(ref_same[rows].all(1) if name != "toppling"
+                                                               else ~ref_same[rows].any(1))) if rows.any() else None,
                    "mjx_stable_fraction": float(p_mjx[rows].mean()) if rows.any() else None}
-            for name, rows in (("floor", is_shortcut & on_floor[pair, x, y]), ("solid", is_shortcut & ~on_floor[pair, x, y]))
+            for name, rows in ((k, kind == k) for k in ("floor", "solid", "toppling"))
         },
+        "variants": {},
         "d_masks": {},
         "by_source": {},
     }
@@ -191,11 +237,23 @@ def main(argv=None) -> int:
     truth_denoised = p_ref >= 0.5
     truth_single = ref_same[:, 0]
     for name, predicted in (("support_rule", support[pair, x, y]), ("com_rule", com[pair, x, y]),
-                            ("labeller_denoised", np.where(is_shortcut, True, p_mjx >= 0.5)),
+                            ("labeller_denoised", np.where(is_shortcut, decided[pair, x, y] >= 0.5, p_mjx >= 0.5)),
                             ("mjx_denoised", p_mjx >= 0.5), ("mjx_single_draw", mjx_stable[:, 0]),
                             ("reference_fresh_single_draw", ref_fresh[:, 0])):
         report["d_masks"][name] = {"vs_denoised": classification(predicted, truth_denoised),
                                    "vs_single_draw": classification(predicted, truth_single)}
+    for name, (overrides, stable, seconds) in variants.items():
+        p_variant = stable.mean(1)
+        report["variants"][name] = {
+            "overrides": overrides, "mjx_seconds": seconds,
+            "a_same_draws": {
+                "all": float(np.mean(stable[sim] == ref_same[sim])),
+                "off_knife_edge": float(np.mean(stable[sim & ~knife] == ref_same[sim & ~knife])),
+                "on_knife_edge": float(np.mean(stable[sim & knife] == ref_same[sim & knife])) if (sim & knife).any() else None,
+            },
+            "b_probability": probability_agreement(p_variant[sim], p_ref[sim]),
+            "vs_default_mjx_per_draw": float(np.mean(stable[sim] == mjx_stable[sim])),
+        }
     source_name = np.asarray([sources[p][0] for p in pair])
     source_fill = np.asarray([sources[p][1] for p in pair])
     for name in ("random", "dbl", "hm"):
@@ -220,6 +278,11 @@ def main(argv=None) -> int:
               f"false-stable {d['false_stable_rate']:.3f}")
     for name, shortcut_report in report["shortcut_cells"].items():
         print(f"shortcut {name}: {shortcut_report}")
+    for name, variant in report["variants"].items():
+        print(f"variant {name} {variant['overrides']}: MJX {variant['mjx_seconds']:.1f} s (default "
+              f"{mjx_seconds:.1f} s); same draws off knife edge {100 * variant['a_same_draws']['off_knife_edge']:.2f} %, "
+              f"on it {variant['a_same_draws']['on_knife_edge']}; mean |dP| {variant['b_probability']['mean_abs_dp']:.4f}; "
+              f"confident {variant['b_probability']['confident_agreement']}")
     if args.out:
         atomic_write_json(args.out, report)
     return 0

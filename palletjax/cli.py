@@ -127,7 +127,7 @@ def collect(args: argparse.Namespace) -> int:
     from palletjax.physics import Labeller, PhysicsConfig
 
     physics_config = PhysicsConfig(num_draws=args.draws, max_free=args.max_free, max_static=args.max_static,
-                                   settle_time=args.settle_time)
+                                   settle_time=args.settle_time, contacts_per_free_body=args.contacts_per_free_body)
     # The CoM mask costs ~40 % of a step: built only when the policy or the judge reads it.
     env = Palletization(config, stability=args.stability, with_com_mask="com" in (args.mask, args.stability))
     planner = make_planner(args.policy, config, mask=args.mask)
@@ -246,6 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
     collect_parser.add_argument("--max-free", type=int, default=4, help="boxes simulated free (physics)")
     collect_parser.add_argument("--max-static", type=int, default=8, help="static neighbour boxes (physics)")
     collect_parser.add_argument("--settle-time", type=float, default=0.5, help="seconds of settling (physics)")
+    collect_parser.add_argument("--contacts-per-free-body", type=int, default=0,
+                                help="MJX contacts kept per free box, the deepest first (0: all; physics)")
     collect_parser.add_argument("--episodes-per-batch", type=int, default=32, help="episodes per compiled rollout")
     collect_parser.add_argument("--states-per-episode", type=int, default=4,
                                 help="states drawn per episode of a batch, on average")

@@ -55,11 +55,19 @@ class PhysicsConfig:
     drop_height: float = 0.02  # in; the new box starts this far above its resting height
     move_threshold: float = 0.5  # in; a box that moved farther is unstable
     turn_threshold: float = 5.0  # deg; a box that turned farther is unstable
-    skip_floor: bool = True  # label floor placements stable without simulating them
-    skip_solid: bool = True  # label placements fully supported on solid boxes stable without simulating
+    # Cells decided without simulating (`plan_cells`): each shortcut is a static argument, measured
+    # against the all-free C reference in experiments/physics_agreement.py.
+    skip_floor: bool = True  # floor placements with no taller box within `decide_ring`: stable
+    skip_solid: bool = True  # centre inside the support hull by `decide_margin`, carriers all solid: stable
+    skip_toppling: bool = True  # centre outside the support hull by `decide_margin`, nothing to catch it: unstable
+    decide_margin: float = 0.75  # in, beyond the placement noise; settled poses' offsets are added
+    decide_ring: int = 1  # cells around the footprint a turned box can reach (inspected for walls and ledges)
     num_draws: int = 1  # K noise draws per cell (1 = the paper's single draw)
     hard_threshold: float = 0.5  # hard label = probability >= this
     max_rollouts_per_call: int = 8192  # chunk size of one batched MJX call
+    # MJX's `max_contact_points`: keep only the deepest `contacts_per_free_body * F` contacts of a scene
+    # of F free boxes for the solver (0: keep all 4 per box pair, most of them far apart and idle).
+    contacts_per_free_body: int = 0
 
     def __post_init__(self) -> None:
         checks = {
@@ -72,14 +80,17 @@ class PhysicsConfig:
             "max_static": (0, 64),
             "neighbour_gap": (0.0, 25.0),
             "drop_height": (0.0, 1.0),
+            "decide_margin": (0.0, 25.0),
+            "decide_ring": (0, 10),
             "move_threshold": (0.0, 25.0),
             "turn_threshold": (0.0, 180.0),
             "num_draws": (1, 1024),
             "hard_threshold": (1e-6, 1.0),
             "max_rollouts_per_call": (1, 10_000_000),
+            "contacts_per_free_body": (0, 1024),
         }
         integers = ("solver_iterations", "line_search_iterations", "max_free", "max_static", "num_draws",
-                    "max_rollouts_per_call")
+                    "max_rollouts_per_call", "decide_ring", "contacts_per_free_body")
         for name, (low, high) in checks.items():
             value = getattr(self, name)
             if name in integers and (not isinstance(value, (int, np.integer)) or isinstance(value, bool)):
@@ -343,6 +354,9 @@ def scene_xml(num_free: int, num_static: int, config: PhysicsConfig) -> str:
         f"<default><geom friction='{config.friction} 0.005 0.0001' condim='3'/></default>",
         "<worldbody><geom name='floor' type='plane' size='0 0 1'/>",
     ]
+    if config.contacts_per_free_body > 0:
+        cap = config.contacts_per_free_body * num_free
+        parts.insert(1, f"<custom><numeric name='max_contact_points' data='{cap}'/></custom>")
     for s in range(num_static):
         parts.append(f"<geom name='static{s}' type='box' size='0.01 0.01 0.01' pos='{-20 - s} 0 -20'/>")
     for f in range(num_free):
@@ -456,29 +470,125 @@ def solid_boxes(state: EnvState, config: EnvConfig) -> jax.Array:
     return solid
 
 
+class Surroundings(NamedTuple):
+    """What a box turned or tipping at each corner cell can touch; every field (L, W)."""
+
+    ring_max: jax.Array  # int32 in: the highest cell within the ring outside the footprint (0 off the pallet)
+    lower_max: jax.Array  # int32 in: the highest cell of footprint and ring below the resting height (-1: none)
+    reach_slack: jax.Array  # float32 in: the centre's slack in the 16-normal polygon of the footprint
+    # and ring cells at the resting height (what a box turned by the noise may stand on); < 0 outside
+    square_inside: jax.Array  # bool: the square of half-size `margin` around the centre lies inside the
+    # convex hull of the supported footprint cells (so the centre is at least `margin` inside it);
+    # a sufficient test, exact for rectangular supports
+
+
+def _surroundings(
+    heightmap: jax.Array, dims: jax.Array, resting: jax.Array, ring: int, margin: jax.Array, config: EnvConfig
+) -> Surroundings:
+    """Surroundings of a box of oriented dims (3,) resting at `resting` (L, W) on every corner cell;
+    `margin` (L, W) in is the half-size of the square around the centre that `square_inside` tests.
+
+    (K + 2 ring)^2 shifted views, 16 hull normals each: fine once per labelled pair, too slow for
+    every env step.
+    """
+    size_x, size_y = config.pallet_length, config.pallet_width
+    k = config.max_footprint
+    padded = jnp.pad(heightmap.astype(jnp.int32), ((ring, k - 1 + ring), (ring, k - 1 + ring)))
+    centre = dims[:2].astype(jnp.float32) / 2.0
+    ring_max = jnp.zeros((size_x, size_y), jnp.int32)
+    lower_max = jnp.full((size_x, size_y), -1, jnp.int32)
+    reach = [jnp.full((size_x, size_y), -jnp.inf, jnp.float32) for _ in geometry.HULL_DIRECTIONS]
+    # A point p is in the convex hull of the supported cells if each closed quadrant around it holds
+    # a supported point (no line through p then has them all strictly on one side). The square of
+    # half-size `margin` around the centre is inside iff its 4 corners are: 4 x 4 quadrant flags.
+    signs = ((1, 1), (1, -1), (-1, 1), (-1, -1))
+    corners = [(centre[0] + sx * margin, centre[1] + sy * margin) for sx, sy in signs]
+    quadrant = [[jnp.zeros((size_x, size_y), bool) for _ in signs] for _ in signs]
+    for i in range(-ring, k + ring):
+        for j in range(-ring, k + ring):
+            heights = padded[i + ring : i + ring + size_x, j + ring : j + ring + size_y]
+            inside = (i >= 0) & (i < dims[0]) & (j >= 0) & (j < dims[1])
+            near = (i < dims[0] + ring) & (j < dims[1] + ring)
+            ring_max = jnp.where(near & ~inside, jnp.maximum(ring_max, heights), ring_max)
+            lower_max = jnp.where(near & (heights < resting), jnp.maximum(lower_max, heights), lower_max)
+            level = near & (heights == resting)
+            supported = inside & (heights == resting)  # the unit cell [i, i+1] x [j, j+1]
+            for c, (px, py) in enumerate(corners):
+                for q, (qx, qy) in enumerate(signs):
+                    reaches_x = (i + 1 >= px) if qx > 0 else (i <= px)
+                    reaches_y = (j + 1 >= py) if qy > 0 else (j <= py)
+                    quadrant[c][q] = quadrant[c][q] | (supported & reaches_x & reaches_y)
+            for d, (a, b) in enumerate(geometry.HULL_DIRECTIONS):
+                value = a * (i + 0.5) + b * (j + 0.5) + 0.5 * (abs(a) + abs(b))
+                reach[d] = jnp.where(level, jnp.maximum(reach[d], value), reach[d])
+    reach_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
+    for d, (a, b) in enumerate(geometry.HULL_DIRECTIONS):
+        slack = (reach[d] - (a * centre[0] + b * centre[1])) / float(np.hypot(a, b))
+        reach_slack = jnp.minimum(reach_slack, slack)
+    square_inside = functools.reduce(jnp.logical_and, [flag for flags in quadrant for flag in flags])
+    return Surroundings(ring_max, lower_max, reach_slack, square_inside)
+
+
+def pose_offsets(state: EnvState) -> jax.Array:
+    """(B,) in: how far each placed box's settled pose may put its edges from the grid's nominal ones:
+    the centre's offset plus the half-diagonal times the turn (0 under an analytic judge)."""
+    nominal = state.placed_corner.astype(jnp.float32) + state.placed_dims.astype(jnp.float32) / 2.0
+    shift = jnp.linalg.norm(state.placed_position - nominal, axis=-1)
+    half_diagonal = jnp.linalg.norm(state.placed_dims.astype(jnp.float32), axis=-1) / 2.0
+    turn = jnp.deg2rad(rotation_angle(jnp.asarray(IDENTITY_QUATERNION), state.placed_quaternion))
+    return shift + half_diagonal * turn
+
+
 def plan_cells(state: EnvState, dims: jax.Array, env_config: EnvConfig, config: PhysicsConfig) -> CellPlan:
-    """Cells off the pallet or over the height limit are 0 without simulating; with `skip_floor`,
-    cells on the floor are 1, and with `skip_solid`, cells whose footprint is all at one height on
-    solid boxes (`solid_boxes`) are 1: no box under them can tip or slide."""
-    resting = geometry.resting_height(state.heightmap, dims, env_config)
-    feasible = geometry.geometric_feasible(resting, dims, env_config)
-    decided_stable = (resting == 0) if config.skip_floor else jnp.zeros_like(feasible)
+    """Which cells need simulating; the others are decided by statics alone.
+
+    Off the pallet or over the height limit: 0. The rest, each shortcut a PhysicsConfig switch, with
+    a ring of `decide_ring` cells around the footprint and a margin d = `decide_margin` plus the
+    largest `pose_offsets` of the boxes the footprint rests on:
+      * skip_floor: on the floor, no taller box in the ring (a turned box would push into it): 1;
+      * skip_solid: every box it rests on is solid (`solid_boxes`: nothing below can tip or slide),
+        the square of half-size d around its centre lies in the hull of its supported cells, and no
+        taller box is in the ring: 1;
+      * skip_toppling: its centre is outside the hull of its supported cells by more than d (the
+        16-normal polygon circumscribes the hull, so its slack is an upper bound), and outside that
+        of the footprint and ring cells at the resting height too (a turned box may reach those), no
+        taller box is in the ring, and no cell of footprint or ring below the resting height lies
+        within the drop that would catch the box before it turns 1.5 x `turn_threshold`: it tips
+        about a hull edge and falls: 0.
+    d covers the placement noise (4 sigma of 0.05 in is 0.2 in); the agreement experiment measures
+    what is left.
+    """
+    with_com = config.skip_solid or config.skip_toppling
+    features = geometry.placement_features(state.heightmap, dims, env_config, with_com=with_com)
+    resting = features.resting_height
+    feasible = features.geometric
+    lo, hi = state.placed_corner, state.placed_corner + state.placed_dims
+    cells_x = jnp.arange(env_config.pallet_length)[None, :, None]
+    cells_y = jnp.arange(env_config.pallet_width)[None, None, :]
+    touches = (  # (B, L, W): box j's top carries a footprint with its corner on the cell
+        (cells_x < hi[:, 0, None, None]) & (cells_x + dims[0] > lo[:, 0, None, None])
+        & (cells_y < hi[:, 1, None, None]) & (cells_y + dims[1] > lo[:, 1, None, None])
+        & (hi[:, 2, None, None] == resting[None])
+        & (jnp.arange(env_config.num_boxes) < state.num_placed)[:, None, None]
+    )  # fmt: skip
+    offset = jnp.max(jnp.where(touches, pose_offsets(state)[:, None, None], 0.0), axis=0)
+    margin = config.decide_margin + offset  # (L, W) in
+    around = _surroundings(state.heightmap, dims, resting, config.decide_ring, margin, env_config)
+    no_wall = around.ring_max <= resting
+    decided_stable = ((resting == 0) & no_wall) if config.skip_floor else jnp.zeros_like(feasible)
     if config.skip_solid:
-        fully_supported = geometry.footprint_min(state.heightmap, dims, env_config) == resting
-        solid = solid_boxes(state, env_config)
-        lo, hi = state.placed_corner, state.placed_corner + state.placed_dims
-        cells_x = jnp.arange(env_config.pallet_length)[None, :, None]
-        cells_y = jnp.arange(env_config.pallet_width)[None, None, :]
-        touches = (  # (B, L, W): box j's top carries a footprint with its corner on the cell
-            (cells_x < hi[:, 0, None, None]) & (cells_x + dims[0] > lo[:, 0, None, None])
-            & (cells_y < hi[:, 1, None, None]) & (cells_y + dims[1] > lo[:, 1, None, None])
-            & (hi[:, 2, None, None] == resting[None])
-            & (jnp.arange(env_config.num_boxes) < state.num_placed)[:, None, None]
-        )  # fmt: skip
-        on_solid = ~jnp.any(touches & ~solid[:, None, None], axis=0)
-        decided_stable = decided_stable | (fully_supported & on_solid & (resting > 0))
+        on_solid = ~jnp.any(touches & ~solid_boxes(state, env_config)[:, None, None], axis=0)
+        decided_stable = decided_stable | (on_solid & around.square_inside & no_wall & (resting > 0))
+    decided_unstable = jnp.zeros_like(feasible)
+    if config.skip_toppling:
+        diagonal = jnp.sqrt(jnp.sum(dims[:2].astype(jnp.float32) ** 2))  # in
+        catch = diagonal * np.tan(np.deg2rad(1.5 * config.turn_threshold))  # in of drop
+        clear_below = (resting - around.lower_max) > catch
+        outside = (features.com_slack < -margin) & (around.reach_slack < -margin)
+        decided_unstable = outside & no_wall & clear_below & (resting > 0)
+    decided = (decided_stable | decided_unstable) & feasible
     return CellPlan(
-        simulate=feasible & ~decided_stable,
+        simulate=feasible & ~decided,
         decided=jnp.where(feasible & decided_stable, 1.0, 0.0).astype(jnp.float32),
         resting_height=resting,
     )

@@ -376,9 +376,9 @@ def test_collect_command_labels_with_physics(tmp_path, capsys):
     assert summary["written"] == len(samples) == summary["samples"] >= 1
     assert np.all(samples.num_draws == 2) and np.all(samples.source == "dbl") and np.all(samples.orientation == 0)
     # Probabilities are fractions of K = 2 draws; 0 off the mask; feasible cells decided without
-    # simulating (on the floor, on solid boxes) are 1.
+    # simulating are certain: 1 (on the floor, on solid boxes) or 0 (toppling).
     assert set(np.unique(samples.probability).tolist()) <= {0.0, 0.5, 1.0}
     assert not np.any(samples.probability[~samples.geometric])
     decided = samples.geometric & ~samples.simulated
-    assert np.all(samples.probability[decided] == 1.0)
+    assert np.all(np.isin(samples.probability[decided], [0.0, 1.0])) and np.any(samples.probability[decided] == 1.0)
     assert samples.simulated.any()  # some cells did go through MJX

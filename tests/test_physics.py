@@ -49,10 +49,13 @@ ENV = EnvConfig(
 )
 # Small local scenes, floor cells simulated too: a brick grid has at most 7 x 9 = 63 cells to
 # simulate, so with K = 2 and 64 rollouts a call every chunk is 32 cells (one compiled shape).
+# The shortcuts are off here, so the hand scenes go through MJX; they have tests of their own.
 CONFIG = PhysicsConfig(
-    max_free=3, max_static=2, settle_time=0.4, num_draws=2, skip_floor=False, max_rollouts_per_call=64,
+    max_free=3, max_static=2, settle_time=0.4, num_draws=2, skip_floor=False, skip_solid=False,
+    skip_toppling=False, max_rollouts_per_call=64,
     free_tiers=(),  # one scene size: one compile per labeller (the tiers have a test of their own)
 )
+SHORTCUTS = dataclasses.replace(CONFIG, skip_floor=True, skip_solid=True, skip_toppling=True)
 LONG_CONFIG = dataclasses.replace(CONFIG, settle_time=2 * CONFIG.settle_time)
 NOISY = PhysicsParams()  # the paper's 0.05 in, 5 deg
 QUIET = PhysicsParams(noise_xy_std=0.0, noise_yaw_std=0.0)
@@ -372,29 +375,150 @@ def test_doubling_the_settle_time_keeps_labels_off_the_knife_edge(tower, tower_l
     assert len(mismatch) == 0, f"settle {CONFIG.settle_time} s and {LONG_CONFIG.settle_time} s disagree at {mismatch.tolist()}"
 
 
-def test_cells_decided_without_simulation():
-    # Two cubes stacked on x, y 10..16 (top 12 in); the brick stood on its end (10 in tall).
+def plan_one(state, dims, config=SHORTCUTS) -> physics.CellPlan:
+    plan = jax.jit(physics.plan_cells, static_argnums=(2, 3))(state, jnp.asarray(dims, jnp.int32), ENV, config)
+    return jax.tree.map(np.asarray, plan)
+
+
+def square_inside_numpy(heightmap, dims, cell, margin) -> bool:
+    """Whether the square of half-size `margin` around the box centre lies in the convex hull of the
+    supported footprint cells (scipy's hull of their corners)."""
+    heightmap = np.asarray(heightmap)
+    x, y = cell
+    window = heightmap[x : x + int(dims[0]), y : y + int(dims[1])]
+    rows, columns = np.nonzero(window == window.max())
+    points = np.concatenate([np.stack([rows + a, columns + b], -1) for a in (0, 1) for b in (0, 1)])
+    centre = np.array([dims[0] / 2.0, dims[1] / 2.0])
+    square = centre + margin * np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])
+    if len(np.unique(points[:, 0])) < 2 or len(np.unique(points[:, 1])) < 2:
+        return False
+    hull = ConvexHull(points)
+    return bool(np.all(square @ hull.equations[:, :2].T + hull.equations[:, 2] <= 1e-6))
+
+
+def surroundings_numpy(heightmap, dims, cell, ring):
+    """(ring_max, lower_max, reach_slack) of one corner cell, by brute force (see physics._surroundings)."""
+    heightmap = np.asarray(heightmap)
+    x, y = cell
+    length, width = int(dims[0]), int(dims[1])
+    resting = heightmap[x : x + length, y : y + width].max()
+    padded = np.pad(heightmap, ring + 12)  # the floor (0) beyond the pallet
+    window = padded[x + 12 : x + 12 + length + 2 * ring, y + 12 : y + 12 + width + 2 * ring]
+    inside = np.zeros(window.shape, bool)
+    inside[ring : ring + length, ring : ring + width] = True
+    ring_max = int(window[~inside].max()) if ring else 0
+    lower = window[window < resting]
+    lower_max = int(lower.max()) if lower.size else -1
+    rows, columns = np.nonzero(window == resting)
+    centre = np.array([length / 2.0 + ring, width / 2.0 + ring])
+    slack = np.inf
+    for a, b in geometry.HULL_DIRECTIONS:
+        reach = np.max(a * (rows + 0.5) + b * (columns + 0.5)) + 0.5 * (abs(a) + abs(b))
+        slack = min(slack, (reach - (a * centre[0] + b * centre[1])) / np.hypot(a, b))
+    return ring_max, lower_max, slack
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_surroundings_match_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    heightmap = jnp.asarray(rng.choice([0, 4, 6, 10, 12], size=(ENV.pallet_length, ENV.pallet_width)), jnp.int32)
+    for dims, ring in (((10, 8, 6), 1), ((6, 6, 6), 2), ((4, 4, 4), 0)):
+        dims = np.asarray(dims)
+        resting = geometry.resting_height(heightmap, jnp.asarray(dims), ENV)
+        margin = jnp.asarray(rng.choice([0.0, 0.5, 0.75, 1.5], size=resting.shape), jnp.float32)
+        around = jax.tree.map(np.asarray, physics._surroundings(heightmap, jnp.asarray(dims), resting, ring, margin, ENV))
+        inside_count = 0
+        for cell in np.argwhere(feasible_cells(dims))[::5]:
+            ring_max, lower_max, slack = surroundings_numpy(heightmap, dims, cell, ring)
+            assert around.ring_max[tuple(cell)] == ring_max, (dims, ring, cell)
+            assert around.lower_max[tuple(cell)] == lower_max, (dims, ring, cell)
+            assert around.reach_slack[tuple(cell)] == pytest.approx(slack, abs=1e-4), (dims, ring, cell)
+            # The quadrant test is sufficient, not necessary: never inside where the hull says outside.
+            inside = bool(around.square_inside[tuple(cell)])
+            assert not inside or square_inside_numpy(heightmap, dims, cell, float(margin[tuple(cell)])), (dims, cell)
+            inside_count += inside
+        assert inside_count > 0
+
+
+def test_floor_cells_are_decided_unless_a_taller_box_is_within_the_ring():
+    # Two cubes stacked on x, y 10..16 (top 12 in); the brick stood on its end (10 in tall): every
+    # cell on the tower is over the height limit, every other cell is on the floor.
     tall = build((CUBE, 10, 10, TOWER_MASS), (CUBE, 10, 10, TOWER_MASS))
     dims = np.array([8, 6, 10])
-    skipping = Labeller(ENV, dataclasses.replace(CONFIG, skip_floor=True), NOISY)
-
-    def no_rollouts(*args):
-        raise AssertionError("no cell of this scene needs simulating")
-
-    skipping._rollouts = no_rollouts
-    labels = label_one(skipping, KEY, tall, dims)
+    plan = plan_one(tall, dims)
     heightmap = np.asarray(tall.heightmap)
     on_pallet = feasible_cells(dims)
     resting = np.zeros_like(heightmap)
+    near_wall = np.zeros_like(heightmap, bool)
+    padded = np.pad(heightmap, 1)
     for x, y in np.argwhere(on_pallet):
         resting[x, y] = heightmap[x : x + dims[0], y : y + dims[1]].max()
+        near_wall[x, y] = padded[x : x + dims[0] + 2, y : y + dims[1] + 2].max() > resting[x, y]
     floor = on_pallet & (resting == 0)
     over_limit = on_pallet & (resting + dims[2] > ENV.height_limit)
-    assert floor.any() and over_limit.any() and (~on_pallet).any()
     assert np.all(floor | over_limit | ~on_pallet)
-    assert not np.asarray(labels.simulated).any()
-    np.testing.assert_array_equal(np.asarray(labels.probability[0]), floor.astype(np.float32))
-    np.testing.assert_array_equal(np.asarray(labels.hard[0]), floor)
+    assert (floor & near_wall).any() and (floor & ~near_wall).any() and over_limit.any()
+    np.testing.assert_array_equal(plan.simulate, floor & near_wall)  # a turned box may push the tower
+    np.testing.assert_array_equal(plan.decided, (floor & ~near_wall).astype(np.float32))
+    # With every shortcut off, every feasible cell is simulated.
+    np.testing.assert_array_equal(plan_one(tall, dims, CONFIG).simulate, floor)
+
+
+def test_toppling_cells_are_decided_unstable_and_the_c_reference_agrees(tower):
+    plan = plan_one(tower, CUBE_DIMS)
+    heightmap = np.asarray(tower.heightmap)
+    on_tower = feasible_cells(CUBE_DIMS) & (plan.resting_height == 6)
+    toppling = on_tower & ~plan.simulate & (plan.decided == 0)
+    # A cube on the cube tower, 1 to 5 in of overhang (a brick on the 16 in pallet overhangs at most 1 in).
+    assert toppling.sum() >= 10
+    for cell in np.argwhere(on_tower):
+        _, _, slack = surroundings_numpy(heightmap, CUBE_DIMS, cell, 0)  # < 0: centre outside the support
+        _, _, reach_slack = surroundings_numpy(heightmap, CUBE_DIMS, cell, SHORTCUTS.decide_ring)
+        # Decided exactly where the centre is more than the margin outside the support polygon, and
+        # outside that of the tower cells a turned box could reach (the floor, 6 in down, catches nothing).
+        expected = slack < -SHORTCUTS.decide_margin and reach_slack < -SHORTCUTS.decide_margin
+        assert not expected or support_distance(heightmap, CUBE_DIMS, cell) > 0
+        assert bool(toppling[tuple(cell)]) == expected, (cell, distance, reach_slack)
+    cells = np.argwhere(toppling)[::3]
+    reference = c_stable(tower, CUBE_DIMS, BRICK_MASS, cells, labeller_noise(KEY, 0, cells), CONFIG)
+    assert not reference.any(), f"the reference kept boxes standing at {cells[reference.any(1)].tolist()}"
+
+
+def test_a_ledge_within_the_catch_drop_keeps_a_toppling_cell_simulated():
+    # Heightmaps set by hand (the toppling shortcut reads only the heightmap): a 6 in block on
+    # x 0..5 and beside it, on x 5..16, a ledge 1 in or 4 in lower.
+    empty = build()
+    dims = np.array([10, 8, 6])
+    cell = (2, 4)  # brick on x 2..12: 3 in on the block, centre x = 7, 2 in past its edge
+    decided = {}
+    for ledge in (5, 2):
+        heightmap = np.zeros((ENV.pallet_length, ENV.pallet_width), np.int32)
+        heightmap[0:5, :] = 6
+        heightmap[5:, :] = ledge
+        plan = plan_one(empty.replace(heightmap=jnp.asarray(heightmap)), dims)
+        assert plan.resting_height[cell] == 6 and support_distance(heightmap, dims, cell) == pytest.approx(2.0)
+        decided[ledge] = not plan.simulate[cell]
+    catch = np.hypot(10, 8) * np.tan(np.deg2rad(1.5 * SHORTCUTS.turn_threshold))  # 1.7 in
+    assert 1 < catch < 4
+    assert decided == {5: False, 2: True}  # 1 in down it is caught within the turn threshold; 4 in down it falls
+
+
+def test_brick_centred_on_a_solid_tower_is_decided_stable_and_the_c_reference_agrees(tower):
+    plan = plan_one(tower, BRICK_DIMS)
+    cell = (3, 4)  # centre (8, 8) on the tower's centre: 3 in inside every edge
+    assert not plan.simulate[cell] and plan.decided[cell] == 1.0
+    on_tower = feasible_cells(BRICK_DIMS) & (plan.resting_height == 6)
+    stable = on_tower & ~plan.simulate & (plan.decided == 1)
+    for x, y in np.argwhere(on_tower):
+        expected = square_inside_numpy(tower.heightmap, BRICK_DIMS, (x, y), SHORTCUTS.decide_margin)
+        assert bool(stable[x, y]) == expected, (x, y)
+    cells = np.argwhere(stable)
+    reference = c_stable(tower, BRICK_DIMS, BRICK_MASS, cells, labeller_noise(KEY, 0, cells), CONFIG)
+    assert reference.all()
+    # A light brick on the tower: the cube under a heavy box is not solid, so the shortcut is off.
+    balanced = build((CUBE, 2, 3, TOWER_MASS), (BRICK, 2, 2, 0.5))
+    plan = plan_one(balanced, CUBE_DIMS)
+    assert plan.simulate[6, 3] and plan.simulate[2, 3]  # on the brick's overhang, and over the tower
 
 
 @pytest.mark.parametrize(
@@ -482,6 +606,18 @@ def test_physics_stability_by_name_constructs():
     env = Palletization(ENV, stability="physics")
     assert isinstance(env.judge, PhysicsJudge)
     assert env.judge.config == PhysicsConfig() and env.judge.env_config == ENV
+
+
+def test_contact_cap_limits_the_contacts_the_solver_sees():
+    from mujoco import mjx
+
+    def contacts(config, free, static):
+        return mjx.make_data(physics.scene_model(free, static, config)[1])._impl.contact.dist.shape[0]
+
+    # Uncapped: 4 per box pair (F(F-1)/2 free pairs and F x S free-static pairs) and 4 per box on the floor.
+    assert contacts(PhysicsConfig(), 4, 8) == 4 * (6 + 32) + 4 * 4
+    assert contacts(PhysicsConfig(contacts_per_free_body=16), 4, 8) == 64
+    assert contacts(PhysicsConfig(contacts_per_free_body=16), 1, 1) == 8  # never more than uncapped
 
 
 def test_scene_tiers_label_as_one_scene_size_does():

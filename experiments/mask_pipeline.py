@@ -1,0 +1,112 @@
+"""The learned-mask measurement end to end, in one process: collect, train-mask, mask_iou.
+
+1. Training data: `--train-states` visited states of each policy (random-feasible, DBL, HM, support
+   mask and judge), every buffered box in `--orientations`, labelled with K = `--train-draws`
+   noise draws, appended to OUT/train (one dataset; train-mask splits it by episode).
+2. Held-out data: `--eval-states` states of each policy from other seeds (other episodes), labelled
+   with K = `--eval-draws` (>= 16: the denoised labels), in OUT/eval.
+3. `palletjax train-mask --data OUT/train --out OUT/run`.
+4. `experiments/mask_iou.py` on all of OUT/eval: support rule, CoM rule and the learned mask against
+   single-draw and denoised labels; JSON and picture in OUT.
+
+The same as running `palletjax collect` six times and then the two commands, except that each K's
+labeller is compiled once (MJX compiles take most of a small run). A summary with the collection
+rates is written to OUT/pipeline.json.
+
+    python experiments/mask_pipeline.py --out runs/mask_pipeline             # defaults: a GPU-sized run
+    python experiments/mask_pipeline.py --out /tmp/mp --train-states 6 --eval-states 3 --train-draws 1 \\
+        --eval-draws 2 --orientations 0 --max-free 1 --max-static 1 --epochs 2 --features 8 16  # CPU smoke
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+
+import jax
+
+from palletjax import cli, dataset
+from palletjax.env import Palletization
+from palletjax.heuristics import make_planner
+from palletjax.io import atomic_write_json
+from palletjax.physics import Labeller, PhysicsConfig
+from palletjax.types import EnvConfig
+
+POLICIES = ("random", "dbl", "hm")
+EVAL_SEED_OFFSET = 1000  # held-out episodes come from seeds seed + 1000 + policy index
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True, help="folder: train/, eval/, run/, JSON and picture")
+    parser.add_argument("--buffer", type=int, default=3)
+    parser.add_argument("--train-states", type=int, default=200, help="states per policy")
+    parser.add_argument("--eval-states", type=int, default=30, help="held-out states per policy")
+    parser.add_argument("--train-draws", type=int, default=4)
+    parser.add_argument("--eval-draws", type=int, default=16)
+    parser.add_argument("--orientations", default="all")
+    parser.add_argument("--contacts-per-free-body", type=int, default=PhysicsConfig.contacts_per_free_body)
+    parser.add_argument("--max-free", type=int, default=PhysicsConfig.max_free)
+    parser.add_argument("--max-static", type=int, default=PhysicsConfig.max_static)
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128])
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    if args.eval_draws < 1 or args.train_draws < 1 or args.train_states < 1 or args.eval_states < 1:
+        raise SystemExit("--train-states, --eval-states, --train-draws and --eval-draws must be >= 1")
+    orientations = cli._parse_orientations(args.orientations)
+
+    config = EnvConfig(buffer_size=args.buffer)
+    env = Palletization(config, stability="support", with_com_mask=False)
+    device = jax.devices()[0].device_kind
+    summary = {"device": device, "args": vars(args), "collections": []}
+    for split, states, draws, seed_base in (("train", args.train_states, args.train_draws, args.seed),
+                                            ("eval", args.eval_states, args.eval_draws, args.seed + EVAL_SEED_OFFSET)):
+        physics_config = PhysicsConfig(num_draws=draws, contacts_per_free_body=args.contacts_per_free_body,
+                                       max_free=args.max_free, max_static=args.max_static,
+                                       free_tiers=tuple(t for t in PhysicsConfig.free_tiers if t < args.max_free))
+        labeller = Labeller(config, physics_config)
+        store = dataset.Dataset(os.path.join(args.out, split))
+        for index, policy in enumerate(POLICIES):
+            seed = seed_base + index
+            start = time.perf_counter()
+            samples = dataset.collect(jax.random.key(seed), env, make_planner(policy, config, mask="support"), states,
+                                      labeller, source=policy, seed=seed, orientations=orientations)
+            seconds = time.perf_counter() - start
+            meta = {"policy": policy, "mask": "support", "stability": "support", "seed": seed, "states": states,
+                    "orientations": list(orientations), "physics": dataclasses.asdict(physics_config),
+                    "env": dataclasses.asdict(config), "device": device, "seconds": seconds}
+            written = store.append(samples, config, meta)
+            stats = dataset.summarize(samples)
+            rollouts = stats["simulated_cells"] * draws
+            row = {"split": split, "policy": policy, "draws": draws, "written": written, "seconds": seconds,
+                   "rollouts_per_s": rollouts / seconds, "geometric_cells_per_s": stats["geometric_cells"] / seconds,
+                   **stats}
+            summary["collections"].append(row)
+            print(f"{split:5s} {policy:6s} K={draws:2d}: {stats['samples']} samples, {100 * stats['stable_fraction']:.1f} % "
+                  f"stable, {stats['simulated_cells']} of {stats['geometric_cells']} feasible cells simulated, "
+                  f"{row['geometric_cells_per_s']:.0f} feasible cells/s, {row['rollouts_per_s']:.0f} rollouts/s "
+                  f"({seconds:.1f} s incl. compile) [{device}]", flush=True)
+            atomic_write_json(os.path.join(args.out, "pipeline.json"), summary)
+
+    run = os.path.join(args.out, "run")
+    start = time.perf_counter()
+    cli.main(["train-mask", "--data", os.path.join(args.out, "train"), "--out", run, "--epochs", str(args.epochs),
+              "--batch-size", str(args.batch_size), "--features", *map(str, args.features), "--seed", str(args.seed)])
+    summary["train_seconds"] = time.perf_counter() - start
+    atomic_write_json(os.path.join(args.out, "pipeline.json"), summary)
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import mask_iou
+
+    mask_iou.main(["--data", os.path.join(args.out, "eval"), "--run", run, "--split", "all",
+                   "--out", os.path.join(args.out, "mask_iou.json"), "--picture", os.path.join(args.out, "mask_iou.png")])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
