@@ -608,6 +608,21 @@ def test_physics_stability_by_name_constructs():
     assert env.judge.config == PhysicsConfig() and env.judge.env_config == ENV
 
 
+def test_settled_pose_offsets_widen_the_margin(tower):
+    # The brick's centre 1 in inside the tower's x edge (x 5..15 on the tower's 5..11): decided stable
+    # on the nominal pose; once the tower has settled 0.5 in off the grid, the margin (0.75 in + 0.5 in)
+    # no longer fits and the cell goes to MJX. The centred cell (3 in inside) stays decided.
+    near_edge, centred = (5, 4), (3, 4)
+    nominal = plan_one(tower, BRICK_DIMS)
+    assert not nominal.simulate[near_edge] and nominal.decided[near_edge] == 1.0
+    np.testing.assert_allclose(np.asarray(physics.pose_offsets(tower))[:1], 0.0, atol=1e-6)
+    moved = tower.replace(placed_position=tower.placed_position.at[0, 0].add(0.5))
+    assert float(physics.pose_offsets(moved)[0]) == pytest.approx(0.5)
+    settled = plan_one(moved, BRICK_DIMS)
+    assert settled.simulate[near_edge]
+    assert not settled.simulate[centred] and settled.decided[centred] == 1.0
+
+
 def test_contact_cap_limits_the_contacts_the_solver_sees():
     from mujoco import mjx
 
