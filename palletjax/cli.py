@@ -246,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect_parser.add_argument("--max-free", type=int, default=4, help="boxes simulated free (physics)")
     collect_parser.add_argument("--max-static", type=int, default=8, help="static neighbour boxes (physics)")
     collect_parser.add_argument("--settle-time", type=float, default=0.5, help="seconds of settling (physics)")
-    collect_parser.add_argument("--contacts-per-free-body", type=int, default=0,
+    collect_parser.add_argument("--contacts-per-free-body", type=int, default=16,
                                 help="MJX contacts kept per free box, the deepest first (0: all; physics)")
     collect_parser.add_argument("--episodes-per-batch", type=int, default=32, help="episodes per compiled rollout")
     collect_parser.add_argument("--states-per-episode", type=int, default=4,

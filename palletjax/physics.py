@@ -67,7 +67,9 @@ class PhysicsConfig:
     max_rollouts_per_call: int = 8192  # chunk size of one batched MJX call
     # MJX's `max_contact_points`: keep only the deepest `contacts_per_free_body * F` contacts of a scene
     # of F free boxes for the solver (0: keep all 4 per box pair, most of them far apart and idle).
-    contacts_per_free_body: int = 0
+    # 16 gave the uncapped verdicts on every one of 1,620 rollouts (32 pairs of the agreement
+    # experiment, CPU) and ran 1.8-2.3x faster.
+    contacts_per_free_body: int = 16
 
     def __post_init__(self) -> None:
         checks = {

@@ -630,7 +630,7 @@ def test_contact_cap_limits_the_contacts_the_solver_sees():
         return mjx.make_data(physics.scene_model(free, static, config)[1])._impl.contact.dist.shape[0]
 
     # Uncapped: 4 per box pair (F(F-1)/2 free pairs and F x S free-static pairs) and 4 per box on the floor.
-    assert contacts(PhysicsConfig(), 4, 8) == 4 * (6 + 32) + 4 * 4
+    assert contacts(PhysicsConfig(contacts_per_free_body=0), 4, 8) == 4 * (6 + 32) + 4 * 4
     assert contacts(PhysicsConfig(contacts_per_free_body=16), 4, 8) == 64
     assert contacts(PhysicsConfig(contacts_per_free_body=16), 1, 1) == 8  # never more than uncapped
 
