@@ -16,7 +16,7 @@ uses fresh draws (the noise floor). Reported:
       denoised (P >= 0.5 over K draws): IoU of the stable class, precision, recall, false-stable rate.
 
     python experiments/physics_agreement.py --out experiments/results/physics_agreement.json
-    python experiments/physics_agreement.py --variant short:settle_time=0.3 --variant cap:contacts_per_free_body=24
+    python experiments/physics_agreement.py --variant free8:max_free=8,free_tiers=1+2+4 --variant nocap:contacts_per_free_body=0
 """
 
 from __future__ import annotations
@@ -70,7 +70,8 @@ def probability_agreement(p_a: np.ndarray, p_b: np.ndarray) -> dict:
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
-    """'name:field=value,field=value' -> (name, PhysicsConfig overrides); values parsed as int/float/bool."""
+    """'name:field=value,field=value' -> (name, PhysicsConfig overrides); values parsed as int, float,
+    bool, or a tuple of ints joined by '+' (free_tiers=1+2)."""
     name, _, body = text.partition(":")
     fields = {f.name: f.type for f in dataclasses.fields(physics.PhysicsConfig)}
     overrides = {}
@@ -78,9 +79,15 @@ def parse_variant(text: str) -> tuple[str, dict]:
         field, _, value = item.partition("=")
         if field not in fields:
             raise SystemExit(f"--variant {text!r}: {field!r} is not a PhysicsConfig field ({', '.join(fields)})")
-        overrides[field] = {"True": True, "False": False}.get(value, None)
-        if overrides[field] is None:
-            overrides[field] = float(value) if any(c in value for c in ".e") else int(value)
+        try:
+            if value in ("True", "False"):
+                overrides[field] = value == "True"
+            elif "+" in value or fields[field] in ("tuple[int, ...]", tuple):
+                overrides[field] = tuple(int(part) for part in value.split("+") if part)
+            else:
+                overrides[field] = float(value) if any(c in value for c in ".e") else int(value)
+        except ValueError:
+            raise SystemExit(f"--variant {text!r}: cannot read {field}={value!r}") from None
     if not name or not overrides:
         raise SystemExit(f"--variant {text!r}: expected name:field=value[,field=value]")
     return name, overrides
