@@ -144,7 +144,11 @@ def main(argv=None) -> int:
                 plan = labeller.plan(chosen, dims)
                 pair, x, y = np.nonzero(np.asarray(plan.simulate))
                 simulated = len(pair)
-                # Exactly one full batch of `chunk` rollouts (cells repeated if too few): one shape.
+                if simulated == 0:
+                    rows.append({"fill": level, "chunk": chunk, "draws": draws, "skipped": "no cell needs simulating"})
+                    continue
+                # `chunk` rollouts per timed call (cells repeated if too few), split over the scene tiers
+                # by the cells' carriers: each tier runs its share in batches of at most `chunk`.
                 cells_per_call = max(1, chunk // draws)
                 pick = np.resize(np.arange(simulated), cells_per_call)
                 batch = (pair[pick], x[pick] * env_config.pallet_width + y[pick])
@@ -192,8 +196,8 @@ def main(argv=None) -> int:
             ref = reference_rate(chosen, dims, masses, plan, env_config, base, params, args.workers,
                                  args.reference_cells, jax.random.key(3))
             report["reference"][str(level)] = ref
-            best = max(r["simulated_cells_per_s"] for r in rows
-                       if r.get("fill") == level and r["draws"] == 1 and not r.get("end_to_end"))
+            best = max((r["simulated_cells_per_s"] for r in rows if r.get("fill") == level and r.get("draws") == 1
+                        and "simulated_cells_per_s" in r), default=float("nan"))
             ref["mjx_best_simulated_cells_per_s"] = best
             ref["speedup"] = best / ref["cells_per_s"]
             # The pool labels every feasible cell by simulating it (no shortcuts): end to end against that.

@@ -4,7 +4,8 @@
    mask and judge), every buffered box in `--orientations`, labelled with K = `--train-draws`
    noise draws, appended to OUT/train (one dataset; train-mask splits it by episode).
 2. Held-out data: `--eval-states` states of each policy from other seeds (other episodes), labelled
-   with K = `--eval-draws` (>= 16: the denoised labels), in OUT/eval.
+   with K = `--eval-draws` (>= 16: the denoised labels), in OUT/eval; samples whose heightmap and
+   box the training data already holds (the empty pallet, early states) are dropped from it.
 3. `palletjax train-mask --data OUT/train --out OUT/run`.
 4. `experiments/mask_iou.py` on all of OUT/eval: support rule, CoM rule and the learned mask against
    single-draw and denoised labels; JSON and picture in OUT.
@@ -27,6 +28,7 @@ import sys
 import time
 
 import jax
+import numpy as np
 
 from palletjax import cli, dataset
 from palletjax.env import Palletization
@@ -37,6 +39,11 @@ from palletjax.types import EnvConfig
 
 POLICIES = ("random", "dbl", "hm")
 EVAL_SEED_OFFSET = 1000  # held-out episodes come from seeds seed + 1000 + policy index
+
+
+def model_inputs(samples: dataset.Samples) -> list[bytes]:
+    """What the network sees of each sample, as bytes: its heightmap and oriented box."""
+    return [samples.heightmap[i].tobytes() + samples.box_dims[i].tobytes() for i in range(len(samples))]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,12 +65,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.eval_draws < 1 or args.train_draws < 1 or args.train_states < 1 or args.eval_states < 1:
         raise SystemExit("--train-states, --eval-states, --train-draws and --eval-draws must be >= 1")
-    orientations = cli._parse_orientations(args.orientations)
+    try:
+        orientations = cli._parse_orientations(args.orientations)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
 
     config = EnvConfig(buffer_size=args.buffer)
     env = Palletization(config, stability="support", with_com_mask=False)
     device = jax.devices()[0].device_kind
     summary = {"device": device, "args": vars(args), "collections": []}
+    train_inputs: set[bytes] = set()
     for split, states, draws, seed_base in (("train", args.train_states, args.train_draws, args.seed),
                                             ("eval", args.eval_states, args.eval_draws, args.seed + EVAL_SEED_OFFSET)):
         physics_config = PhysicsConfig(num_draws=draws, contacts_per_free_body=args.contacts_per_free_body,
@@ -77,6 +88,14 @@ def main(argv: list[str] | None = None) -> int:
             samples = dataset.collect(jax.random.key(seed), env, make_planner(policy, config, mask="support"), states,
                                       labeller, source=policy, seed=seed, orientations=orientations)
             seconds = time.perf_counter() - start
+            dropped = 0
+            if split == "eval":  # held out: no (heightmap, box) the network was trained on (the empty pallet...)
+                seen = model_inputs(samples)
+                keep = np.asarray([key not in train_inputs for key in seen])
+                dropped = int((~keep).sum())
+                samples = samples.take(np.nonzero(keep)[0])
+            else:
+                train_inputs.update(model_inputs(samples))
             meta = {"policy": policy, "mask": "support", "stability": "support", "seed": seed, "states": states,
                     "orientations": list(orientations), "physics": dataclasses.asdict(physics_config),
                     "env": dataclasses.asdict(config), "device": device, "seconds": seconds}
@@ -84,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             stats = dataset.summarize(samples)
             rollouts = stats["simulated_cells"] * draws
             row = {"split": split, "policy": policy, "draws": draws, "written": written, "seconds": seconds,
+                   "dropped_as_seen_in_train": dropped,
                    "rollouts_per_s": rollouts / seconds, "geometric_cells_per_s": stats["geometric_cells"] / seconds,
                    **stats}
             summary["collections"].append(row)
@@ -95,9 +115,11 @@ def main(argv: list[str] | None = None) -> int:
 
     run = os.path.join(args.out, "run")
     start = time.perf_counter()
-    cli.main(["train-mask", "--data", os.path.join(args.out, "train"), "--out", run, "--epochs", str(args.epochs),
+    code = cli.main(["train-mask", "--data", os.path.join(args.out, "train"), "--out", run, "--epochs", str(args.epochs),
               "--batch-size", str(args.batch_size), "--features", *map(str, args.features), "--seed", str(args.seed)])
     summary["train_seconds"] = time.perf_counter() - start
+    if code != 0:
+        raise SystemExit(f"train-mask failed with status {code}")
     atomic_write_json(os.path.join(args.out, "pipeline.json"), summary)
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))

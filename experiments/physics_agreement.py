@@ -4,7 +4,9 @@ States: rollouts of the random-feasible, DBL and HM planners (support judge) at 
 each paired with its first buffered box in a random orientation. Cells: a sample of the cells MJX
 simulates, plus a few of each kind it decides without simulating (`skip_floor`, `skip_solid`: stable;
 `skip_toppling`: unstable), to check those shortcuts against the reference. `--variant` adds MJX
-configurations (a shorter settle, a contact cap) scored against the same reference draws.
+configurations (more free bodies, no contact cap) scored against the same reference draws. MJX
+times (`mjx_seconds`) include compilation, the same for the default and each variant; the
+benchmarks time the warm path.
 Every cell gets K noise draws; the C reference replays exactly the draws MJX used, and a second C run
 uses fresh draws (the noise floor). Reported:
   (a) MJX vs C on the same draws, per draw, on and off the knife edge (box centre on the support-hull
@@ -80,8 +82,8 @@ def parse_variant(text: str) -> tuple[str, dict]:
         if field not in fields:
             raise SystemExit(f"--variant {text!r}: {field!r} is not a PhysicsConfig field ({', '.join(fields)})")
         try:
-            if value in ("True", "False"):
-                overrides[field] = value == "True"
+            if value.lower() in ("true", "false"):
+                overrides[field] = value.lower() == "true"
             elif "+" in value or fields[field] in ("tuple[int, ...]", tuple):
                 overrides[field] = tuple(int(part) for part in value.split("+") if part)
             else:
@@ -90,6 +92,11 @@ def parse_variant(text: str) -> tuple[str, dict]:
             raise SystemExit(f"--variant {text!r}: cannot read {field}={value!r}") from None
     if not name or not overrides:
         raise SystemExit(f"--variant {text!r}: expected name:field=value[,field=value]")
+    # A variant re-simulates the same cells under the same draws: fields that change which cells are
+    # simulated, or how many draws, are not variants of the rollout.
+    fixed = [f for f in overrides if f == "num_draws" or f.startswith(("skip_", "decide_"))]
+    if fixed:
+        raise SystemExit(f"--variant {text!r}: {', '.join(fixed)} cannot vary (the cells and draws are shared)")
     return name, overrides
 
 
@@ -110,6 +117,13 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
+    variant_configs = {}  # checked before any physics runs
+    for text in args.variant:
+        name, overrides = parse_variant(text)
+        try:
+            variant_configs[name] = (overrides, physics.PhysicsConfig(num_draws=args.draws, **overrides))
+        except (TypeError, ValueError) as error:
+            raise SystemExit(f"--variant {text!r}: {error}") from None
 
     device = jax.devices()[0]
     env_config = EnvConfig(buffer_size=args.buffer)
@@ -175,10 +189,8 @@ def main(argv=None) -> int:
     mjx_stable = labeller.rollout_cells(run_key, states, dims, masses, pair, cell)  # (M, K)
     mjx_seconds = time.perf_counter() - start
     variants = {}
-    for text in args.variant:
-        name, overrides = parse_variant(text)
+    for name, (overrides, _) in variant_configs.items():
         variant_labeller = physics.Labeller(env_config, dataclasses.replace(config, **overrides), params)
-        variant_labeller.rollout_cells(run_key, states, dims, masses, pair[:1], cell[:1])  # compile
         start = time.perf_counter()
         stable = variant_labeller.rollout_cells(run_key, states, dims, masses, pair, cell)
         variants[name] = (overrides, stable, time.perf_counter() - start)
@@ -260,6 +272,8 @@ def main(argv=None) -> int:
             },
             "b_probability": probability_agreement(p_variant[sim], p_ref[sim]),
             "vs_default_mjx_per_draw": float(np.mean(stable[sim] == mjx_stable[sim])),
+            "vs_default_mjx_per_draw_all_cells": float(np.mean(stable == mjx_stable)),
+            "rollouts_compared": int(stable.size),
         }
     source_name = np.asarray([sources[p][0] for p in pair])
     source_fill = np.asarray([sources[p][1] for p in pair])

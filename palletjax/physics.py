@@ -61,14 +61,17 @@ class PhysicsConfig:
     skip_solid: bool = True  # centre inside the support hull by `decide_margin`, carriers all solid: stable
     skip_toppling: bool = True  # centre outside the support hull by `decide_margin`, nothing to catch it: unstable
     decide_margin: float = 0.75  # in, beyond the placement noise; settled poses' offsets are added
-    decide_ring: int = 1  # cells around the footprint a turned box can reach (inspected for walls and ledges)
+    # Cells around the footprint inspected for walls and ledges: a 10 x 8 box turned by 13 deg (2.6 sigma
+    # of the yaw noise) reaches 1 in past its long side.
+    decide_ring: int = 1
     num_draws: int = 1  # K noise draws per cell (1 = the paper's single draw)
     hard_threshold: float = 0.5  # hard label = probability >= this
     max_rollouts_per_call: int = 8192  # chunk size of one batched MJX call
     # MJX's `max_contact_points`: keep only the deepest `contacts_per_free_body * F` contacts of a scene
     # of F free boxes for the solver (0: keep all 4 per box pair, most of them far apart and idle).
-    # 16 gave the uncapped verdicts on every one of 1,620 rollouts (32 pairs of the agreement
-    # experiment, CPU) and ran 1.8-2.3x faster.
+    # 16 gave the uncapped verdicts on every one of 672 rollouts compared (CPU) and ran 2.3x faster on
+    # 30-box scenes; it drops the shallowest contacts, flush side contacts first (on 8 DBL states at 30
+    # boxes, 44 % of 4-free scenes had more touching pairs than the cap allows, support contacts never).
     contacts_per_free_body: int = 16
 
     def __post_init__(self) -> None:
@@ -538,7 +541,8 @@ def pose_offsets(state: EnvState) -> jax.Array:
     shift = jnp.linalg.norm(state.placed_position - nominal, axis=-1)
     half_diagonal = jnp.linalg.norm(state.placed_dims.astype(jnp.float32), axis=-1) / 2.0
     turn = jnp.deg2rad(rotation_angle(jnp.asarray(IDENTITY_QUATERNION), state.placed_quaternion))
-    return shift + half_diagonal * turn
+    placed = jnp.arange(state.placed_dims.shape[0]) < state.num_placed
+    return jnp.where(placed, shift + half_diagonal * turn, 0.0)  # unplaced rows hold zero quaternions
 
 
 def plan_cells(state: EnvState, dims: jax.Array, env_config: EnvConfig, config: PhysicsConfig) -> CellPlan:
@@ -560,8 +564,7 @@ def plan_cells(state: EnvState, dims: jax.Array, env_config: EnvConfig, config: 
     d covers the placement noise (4 sigma of 0.05 in is 0.2 in); the agreement experiment measures
     what is left.
     """
-    with_com = config.skip_solid or config.skip_toppling
-    features = geometry.placement_features(state.heightmap, dims, env_config, with_com=with_com)
+    features = geometry.placement_features(state.heightmap, dims, env_config, with_com=config.skip_toppling)
     resting = features.resting_height
     feasible = features.geometric
     lo, hi = state.placed_corner, state.placed_corner + state.placed_dims
