@@ -117,6 +117,7 @@ def main(argv=None) -> int:
     states, fills = states_at_fill_levels(env, planner, key, args.episodes, tuple(args.fill_levels))
     params = physics.PhysicsParams()
     base = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, settle_time=args.settle_time,
+                                 free_tiers=physics.default_tiers(args.max_free),
                                  contacts_per_free_body=args.contacts_per_free_body)
     rows = []
     report = {"device": device.device_kind, "platform": device.platform, "jax": jax.__version__,

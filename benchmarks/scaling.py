@@ -56,6 +56,7 @@ def main(argv=None) -> int:
     rows = []
     for n in counts:
         config = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, settle_time=args.settle_time,
+                                       free_tiers=physics.default_tiers(args.max_free),
                                        max_rollouts_per_call=args.per_device * n)
         labeller = physics.Labeller(env_config, config, devices=n)
         plan = labeller.plan(states, dims)

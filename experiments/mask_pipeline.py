@@ -34,7 +34,7 @@ from palletjax import cli, dataset
 from palletjax.env import Palletization
 from palletjax.heuristics import make_planner
 from palletjax.io import atomic_write_json
-from palletjax.physics import Labeller, PhysicsConfig
+from palletjax.physics import Labeller, PhysicsConfig, default_tiers
 from palletjax.types import EnvConfig
 
 POLICIES = ("random", "dbl", "hm")
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
                                             ("eval", args.eval_states, args.eval_draws, args.seed + EVAL_SEED_OFFSET)):
         physics_config = PhysicsConfig(num_draws=draws, contacts_per_free_body=args.contacts_per_free_body,
                                        max_free=args.max_free, max_static=args.max_static,
-                                       free_tiers=tuple(t for t in PhysicsConfig.free_tiers if t < args.max_free))
+                                       free_tiers=default_tiers(args.max_free))
         labeller = Labeller(config, physics_config)
         store = dataset.Dataset(os.path.join(args.out, split))
         for index, policy in enumerate(POLICIES):

@@ -129,6 +129,7 @@ def main(argv=None) -> int:
     env_config = EnvConfig(buffer_size=args.buffer)
     env = Palletization(env_config)
     config = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, num_draws=args.draws,
+                                   free_tiers=physics.default_tiers(args.max_free),
                                    skip_floor=True)
     params = physics.PhysicsParams()
     key = jax.random.key(args.seed)

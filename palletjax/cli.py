@@ -124,9 +124,10 @@ def collect(args: argparse.Namespace) -> int:
     from palletjax.env import Palletization
     from palletjax.heuristics import make_planner
     from palletjax.io import atomic_write_json
-    from palletjax.physics import Labeller, PhysicsConfig
+    from palletjax.physics import Labeller, PhysicsConfig, default_tiers
 
     physics_config = PhysicsConfig(num_draws=args.draws, max_free=args.max_free, max_static=args.max_static,
+                                   free_tiers=default_tiers(args.max_free),
                                    settle_time=args.settle_time, contacts_per_free_body=args.contacts_per_free_body)
     # The CoM mask costs ~40 % of a step: built only when the policy or the judge reads it.
     env = Palletization(config, stability=args.stability, with_com_mask="com" in (args.mask, args.stability))
@@ -243,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect_parser.add_argument("--seed", type=int, default=0)
     collect_parser.add_argument("--iteration", type=int, default=0, help="outer-loop iteration, stored per sample")
     collect_parser.add_argument("--orientations", default="all", help="'all' or a comma list of 0..5")
-    collect_parser.add_argument("--max-free", type=int, default=4, help="boxes simulated free (physics)")
+    collect_parser.add_argument("--max-free", type=int, default=8, help="boxes simulated free (physics)")
     collect_parser.add_argument("--max-static", type=int, default=8, help="static neighbour boxes (physics)")
     collect_parser.add_argument("--settle-time", type=float, default=0.5, help="seconds of settling (physics)")
     collect_parser.add_argument("--contacts-per-free-body", type=int, default=16,

@@ -45,8 +45,11 @@ class PhysicsConfig:
     solver_iterations: int = 8  # Newton; 4 makes resting stacks jitter or explode
     line_search_iterations: int = 8
     friction: float = 0.5  # sliding friction coefficient, cardboard on cardboard and on the pallet
-    max_free: int = 4  # F: the new box plus at most F-1 carriers simulated free
-    free_tiers: tuple[int, ...] = (1, 2)  # smaller scene sizes (free bodies) a cell is routed to if it fits
+    # F: the new box plus at most F-1 carriers simulated free. At 30 boxes placed half the simulated cells
+    # have more than 3 carriers; 8 rather than 4 moved mean |dP| against the all-free reference from
+    # 0.047 and 0.058 to 0.035 and 0.036 on two samples of 30-box cells (CPU; README).
+    max_free: int = 8
+    free_tiers: tuple[int, ...] = (1, 2, 4)  # smaller scene sizes (free bodies) a cell is routed to if it fits
     # Solid carriers (`solid_boxes`) as static instead of free: measured on a tower-and-overhang scene,
     # off the knife edge it agreed with C as well (100 %), on it worse (78 % vs 96 %): off by default.
     solid_carriers_static: bool = False
@@ -116,6 +119,11 @@ class PhysicsConfig:
     def num_steps(self) -> int:
         """Physics steps per rollout."""
         return int(round(self.settle_time / self.timestep))
+
+
+def default_tiers(max_free: int) -> tuple[int, ...]:
+    """The default `free_tiers` that lie below `max_free` (for a config with fewer free bodies)."""
+    return tuple(tier for tier in PhysicsConfig.free_tiers if tier < max_free)
 
 
 @struct.dataclass

@@ -34,7 +34,7 @@ def main() -> int:
     cells = np.array([[3, 4], [2, 4], [1, 4], [0, 4], [3, 1], [3, 0], [4, 3]])
     pair = np.zeros(len(cells), np.int32)
     flat = cells[:, 0] * config.pallet_width + cells[:, 1]
-    physics_config = physics.PhysicsConfig(max_free=2, max_static=1, settle_time=0.3, num_draws=2)
+    physics_config = physics.PhysicsConfig(max_free=2, free_tiers=(1,), max_static=1, settle_time=0.3, num_draws=2)
     results = {}
     for devices in (1, 4):
         labeller = physics.Labeller(config, physics_config, devices=devices)

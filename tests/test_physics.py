@@ -478,7 +478,7 @@ def test_toppling_cells_are_decided_unstable_and_the_c_reference_agrees(tower):
         # outside that of the tower cells a turned box could reach (the floor, 6 in down, catches nothing).
         expected = slack < -SHORTCUTS.decide_margin and reach_slack < -SHORTCUTS.decide_margin
         assert not expected or support_distance(heightmap, CUBE_DIMS, cell) > 0
-        assert bool(toppling[tuple(cell)]) == expected, (cell, distance, reach_slack)
+        assert bool(toppling[tuple(cell)]) == expected, (cell, slack, reach_slack)
     cells = np.argwhere(toppling)[::3]
     reference = c_stable(tower, CUBE_DIMS, BRICK_MASS, cells, labeller_noise(KEY, 0, cells), CONFIG)
     assert not reference.any(), f"the reference kept boxes standing at {cells[reference.any(1)].tolist()}"
@@ -537,7 +537,7 @@ def test_brick_centred_on_a_solid_tower_is_decided_stable_and_the_c_reference_ag
         ("max_free", 2.5),
         ("num_draws", "4"),
         ("max_free", True),
-        ("free_tiers", (5,)),
+        ("free_tiers", (9,)),
     ],
 )
 def test_bad_physics_config_names_the_field(field, value):
