@@ -19,7 +19,7 @@ for part in "$@"; do
         --out "$out/labeling_$card.json" 2>&1 | quiet | tail -16 ;;
     agreement)
       timeout 560 python3 experiments/physics_agreement.py --episodes 16 --cells 10 --shortcut-cells 2 \
-        --draws 16 --variant free8:max_free=8,free_tiers=1+2+4 \
+        --draws 16 --variant free4:max_free=4,free_tiers=1+2 \
         --out "$out/physics_agreement_$card.json" 2>&1 | quiet | tail -24 ;;
     mask)
       timeout 560 python3 experiments/mask_pipeline.py --out "$out/mask_pipeline" --train-states 30 \

@@ -18,7 +18,7 @@ uses fresh draws (the noise floor). Reported:
       denoised (P >= 0.5 over K draws): IoU of the stable class, precision, recall, false-stable rate.
 
     python experiments/physics_agreement.py --out experiments/results/physics_agreement.json
-    python experiments/physics_agreement.py --variant free8:max_free=8,free_tiers=1+2+4 --variant nocap:contacts_per_free_body=0
+    python experiments/physics_agreement.py --variant free4:max_free=4,free_tiers=1+2 --variant nocap:contacts_per_free_body=0
 """
 
 from __future__ import annotations
