@@ -117,20 +117,20 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
-    variant_configs = {}  # checked before any physics runs
+    config = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, num_draws=args.draws,
+                                   free_tiers=physics.default_tiers(args.max_free),
+                                   skip_floor=True)
+    variant_configs = {}  # the base config with each variant's overrides, checked before any physics runs
     for text in args.variant:
         name, overrides = parse_variant(text)
         try:
-            variant_configs[name] = (overrides, physics.PhysicsConfig(num_draws=args.draws, **overrides))
+            variant_configs[name] = (overrides, dataclasses.replace(config, **overrides))
         except (TypeError, ValueError) as error:
             raise SystemExit(f"--variant {text!r}: {error}") from None
 
     device = jax.devices()[0]
     env_config = EnvConfig(buffer_size=args.buffer)
     env = Palletization(env_config)
-    config = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, num_draws=args.draws,
-                                   free_tiers=physics.default_tiers(args.max_free),
-                                   skip_floor=True)
     params = physics.PhysicsParams()
     key = jax.random.key(args.seed)
 
@@ -190,8 +190,8 @@ def main(argv=None) -> int:
     mjx_stable = labeller.rollout_cells(run_key, states, dims, masses, pair, cell)  # (M, K)
     mjx_seconds = time.perf_counter() - start
     variants = {}
-    for name, (overrides, _) in variant_configs.items():
-        variant_labeller = physics.Labeller(env_config, dataclasses.replace(config, **overrides), params)
+    for name, (overrides, variant_config) in variant_configs.items():
+        variant_labeller = physics.Labeller(env_config, variant_config, params)
         start = time.perf_counter()
         stable = variant_labeller.rollout_cells(run_key, states, dims, masses, pair, cell)
         variants[name] = (overrides, stable, time.perf_counter() - start)
