@@ -90,6 +90,15 @@ def evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_planner_arguments(parser: argparse.ArgumentParser, flag: str) -> None:
+    """The planner (named by `flag`), the mask it is restricted to and the rule that judges it."""
+    parser.add_argument(flag, choices=("dbl", "hm", "random"), default="dbl")
+    parser.add_argument("--mask", choices=("support", "com", "geometric"), default="support",
+                        help="the mask the planner is restricted to (default: the paper's support rule)")
+    parser.add_argument("--stability", choices=("support", "com"), default="support",
+                        help="the rule that judges each placement (default: support)")
+
+
 def _parse_orientations(text: str) -> tuple[int, ...]:
     """'all' or a comma list of orientation indices 0..5."""
     if text == "all":
@@ -126,9 +135,12 @@ def collect(args: argparse.Namespace) -> int:
     from palletjax.io import atomic_write_json
     from palletjax.physics import Labeller, PhysicsConfig, default_tiers
 
-    physics_config = PhysicsConfig(num_draws=args.draws, max_free=args.max_free, max_static=args.max_static,
-                                   free_tiers=default_tiers(args.max_free),
-                                   settle_time=args.settle_time, contacts_per_free_body=args.contacts_per_free_body)
+    physics_overrides = {name: getattr(args, name) for name in
+                         ("max_free", "max_static", "settle_time", "contacts_per_free_body")
+                         if getattr(args, name) is not None}
+    if "max_free" in physics_overrides:
+        physics_overrides["free_tiers"] = default_tiers(args.max_free)
+    physics_config = PhysicsConfig(num_draws=args.draws, **physics_overrides)
     # The CoM mask costs ~40 % of a step: built only when the policy or the judge reads it.
     env = Palletization(config, stability=args.stability, with_com_mask="com" in (args.mask, args.stability))
     planner = make_planner(args.policy, config, mask=args.mask)
@@ -219,13 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
 
     evaluate_parser = commands.add_parser("evaluate", help="run a planner and report space utilisation")
-    evaluate_parser.add_argument("--planner", choices=("dbl", "hm", "random"), default="dbl")
+    _add_planner_arguments(evaluate_parser, "--planner")
     evaluate_parser.add_argument("--episodes", type=int, default=20)
     evaluate_parser.add_argument("--seed", type=int, default=0)
-    evaluate_parser.add_argument("--mask", choices=("support", "com", "geometric"), default="support",
-                                 help="the mask the planner is restricted to (default: the paper's support rule)")
-    evaluate_parser.add_argument("--stability", choices=("support", "com"), default="support",
-                                 help="the rule that judges each placement (default: support)")
     evaluate_parser.add_argument("--batch", type=int, default=10, help="episodes per compiled call")
     evaluate_parser.add_argument("--json", default=None, help="write the report here")
     evaluate_parser.add_argument("--render", default=None, help="draw episode 0's final pallet to this PNG")
@@ -233,21 +241,18 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate_parser.set_defaults(handler=evaluate)
 
     collect_parser = commands.add_parser("collect", help="physics-label visited states of a planner into a dataset")
-    collect_parser.add_argument("--policy", choices=("dbl", "hm", "random"), default="dbl")
-    collect_parser.add_argument("--mask", choices=("support", "com", "geometric"), default="support",
-                                help="the mask the policy is restricted to (default: support)")
-    collect_parser.add_argument("--stability", choices=("support", "com"), default="support",
-                                help="the rule that judges the policy's placements (default: support)")
+    _add_planner_arguments(collect_parser, "--policy")
     collect_parser.add_argument("--states", type=int, default=2000, help="visited states to label")
     collect_parser.add_argument("--out", required=True, help="dataset folder (created or appended to)")
     collect_parser.add_argument("--draws", type=int, default=16, help="K noise draws per cell (default 16)")
     collect_parser.add_argument("--seed", type=int, default=0)
     collect_parser.add_argument("--iteration", type=int, default=0, help="outer-loop iteration, stored per sample")
     collect_parser.add_argument("--orientations", default="all", help="'all' or a comma list of 0..5")
-    collect_parser.add_argument("--max-free", type=int, default=8, help="boxes simulated free (physics)")
-    collect_parser.add_argument("--max-static", type=int, default=8, help="static neighbour boxes (physics)")
-    collect_parser.add_argument("--settle-time", type=float, default=0.5, help="seconds of settling (physics)")
-    collect_parser.add_argument("--contacts-per-free-body", type=int, default=16,
+    # Physics settings default to PhysicsConfig's (read there, so the two cannot drift apart).
+    collect_parser.add_argument("--max-free", type=int, default=None, help="boxes simulated free (physics)")
+    collect_parser.add_argument("--max-static", type=int, default=None, help="static neighbour boxes (physics)")
+    collect_parser.add_argument("--settle-time", type=float, default=None, help="seconds of settling (physics)")
+    collect_parser.add_argument("--contacts-per-free-body", type=int, default=None,
                                 help="MJX contacts kept per free box, the deepest first (0: all; physics)")
     collect_parser.add_argument("--episodes-per-batch", type=int, default=32, help="episodes per compiled rollout")
     collect_parser.add_argument("--states-per-episode", type=int, default=4,
