@@ -724,13 +724,19 @@ class Labeller:
 
     def plan(self, states: EnvState, dims: jax.Array) -> CellPlan:
         """Which cells of each pair need simulating: CellPlan of (P, L, W) arrays."""
-        return self._plan(states, jnp.asarray(dims, jnp.int32))
+        count = len(dims)
+        states, dims = _pad_pairs((states, jnp.asarray(dims, jnp.int32)), count)
+        return jax.tree.map(lambda leaf: leaf[:count], self._plan(states, dims))
 
     def rollout_cells(
         self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array, pair: np.ndarray, cell: np.ndarray
     ) -> np.ndarray:
         """Simulate the given (pair index, flat cell) list: (M,) each -> (M, K) bool stable, in chunks."""
         pair, cell = np.asarray(pair, np.int32), np.asarray(cell, np.int32)
+        # P padded to a power of two: a new number of pairs reuses the compiled rollouts (pair
+        # indices, and so the draws, are unchanged).
+        states, dims, masses = _pad_pairs((states, jnp.asarray(dims, jnp.int32), jnp.asarray(masses, jnp.float32)),
+                                          len(dims))
         key, states, dims, masses, params = jax.tree.map(
             lambda leaf: self._put_any(leaf, self._replicated),
             (key, states, dims, masses, jax.tree.map(jnp.float32, self.params)),
@@ -738,8 +744,11 @@ class Labeller:
         stable = np.zeros((len(pair), self.config.num_draws), bool)
         sizes = self.config.scene_sizes
         if len(sizes) > 1 and len(pair):
-            needed = np.asarray(self._free_needed(states, dims, jnp.asarray(pair), jnp.asarray(cell)))
-            tier = np.searchsorted(np.asarray(sizes), np.minimum(needed, sizes[-1]))
+            padded = 1 << max(0, (len(pair) - 1).bit_length())  # a power of two: few compilations
+            pair_padded, cell_padded = np.zeros(padded, np.int32), np.zeros(padded, np.int32)
+            pair_padded[: len(pair)], cell_padded[: len(pair)] = pair, cell
+            needed = np.asarray(self._free_needed(states, dims, jnp.asarray(pair_padded), jnp.asarray(cell_padded)))
+            tier = np.searchsorted(np.asarray(sizes), np.minimum(needed[: len(pair)], sizes[-1]))
         else:
             tier = np.zeros(len(pair), np.int64)
         for index, size in enumerate(sizes):
@@ -792,8 +801,26 @@ def _gather(array: jax.Array) -> np.ndarray:
 
 
 def _bucket(size: int, chunk: int) -> int:
-    """Round up to a power of two (at most `chunk`) so chunk shapes repeat."""
-    return min(chunk, 1 << max(0, (size - 1).bit_length()))
+    """The batch shape for `size` rollouts: `chunk` / 4^j for the least j that holds them, j <= 3. A
+    scene size then compiles for at most 4 shapes (each compilation costs seconds to a minute on a
+    GPU: a short `collect` run that met a new shape in every call spent most of its time compiling);
+    a partial chunk is padded at most 4-fold, or up to chunk / 64."""
+    padded = chunk
+    for _ in range(3):
+        if size > padded // 4 or padded // 4 < 1:
+            break
+        padded //= 4
+    return padded
+
+
+def _pad_pairs(tree, count: int):
+    """Pad the leading (pair) axis of every leaf from `count` to a power of two, repeating the last
+    pair: the jitted plan and rollouts then compile once per bucket, not once per pair count."""
+    padded = 1 << max(0, (count - 1).bit_length())
+    if padded == count:
+        return tree
+    index = np.minimum(np.arange(padded), count - 1)
+    return jax.tree.map(lambda leaf: leaf[index], tree)
 
 
 def label_placements(

@@ -653,6 +653,28 @@ def test_scene_tiers_label_as_one_scene_size_does():
     assert expected.any() and not expected.all()
 
 
+def test_a_new_number_of_pairs_reuses_the_compiled_labeller():
+    """Pair counts are padded to a power of two: 3 and then 4 pairs share one compilation of the plan
+    and the rollouts, and a (pair, cell) gets the same draws and verdict in either batch."""
+    scenes = [build((CUBE, 5, 5, TOWER_MASS)), build((CUBE, 0, 0, TOWER_MASS)), build((CUBE, 9, 3, TOWER_MASS)),
+              build((CUBE, 2, 9, TOWER_MASS))]
+    config = PhysicsConfig(max_free=2, max_static=1, settle_time=0.3, num_draws=1, skip_floor=False,
+                           free_tiers=(), max_rollouts_per_call=16)
+    labeller = physics.Labeller(ENV, config, NOISY)
+    pair = np.array([0, 1, 2, 2], np.int32)
+    flat = np.array([6 * 16 + 6, 3 * 16 + 3, 8 * 16 + 2, 0], np.int32)  # on the towers' edges, the floor
+    results, caches = [], []
+    for count in (3, 4):
+        states = stack(scenes[:count])
+        dims, masses = jnp.asarray([BRICK_DIMS] * count), jnp.full(count, BRICK_MASS)
+        plan = labeller.plan(states, dims)
+        assert plan.simulate.shape == (count, ENV.pallet_length, ENV.pallet_width)
+        results.append(labeller.rollout_cells(KEY, states, dims, masses, pair, flat))
+        caches.append((labeller._plan._cache_size(), labeller._rollouts[2]._cache_size()))
+    assert caches[0] == caches[1] == (1, 1), caches
+    np.testing.assert_array_equal(results[0], results[1])
+
+
 @pytest.mark.parametrize("field, value", [("noise_xy_std", -0.1), ("noise_yaw_std", float("nan")), ("noise_yaw_std", 90.0)])
 def test_bad_physics_params_name_the_field(field, value):
     with pytest.raises(ValueError, match=f"PhysicsParams.{field}"):
