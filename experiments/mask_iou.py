@@ -115,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="default: the one the run was trained with")
     parser.add_argument("--threshold", type=float, default=0.5, help="learned mask: probability >= this")
     parser.add_argument("--seed", type=int, default=0, help="key of the single-draw labels")
+    parser.add_argument("--exclude-seen", nargs="*", default=[], metavar="DATA",
+                        help="drop samples whose heightmap and box one of these datasets holds (the training data)")
     parser.add_argument("--max-samples", type=int, default=None, help="score at most this many samples")
     parser.add_argument("--picture", default=None, help="PNG of a few samples side by side")
     parser.add_argument("--picture-samples", type=int, default=4)
@@ -139,6 +141,17 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"no {args.split} samples in {args.data}")
     if len(heights) != 1:
         raise SystemExit(f"the datasets have different height limits {sorted(heights)}")
+    excluded = 0
+    if args.exclude_seen:
+        seen = set()
+        for folder in args.exclude_seen:
+            other = dataset.Dataset(folder).load()
+            seen.update(dataset.model_input_keys(other) if other is not None else ())
+        keep = np.asarray([key not in seen for key in dataset.model_input_keys(samples)], bool)
+        excluded = int((~keep).sum())
+        samples = samples.take(np.nonzero(keep)[0])
+        if len(samples) == 0:
+            raise SystemExit(f"every sample of {args.data} is in {args.exclude_seen}")
     if args.max_samples is not None and len(samples) > args.max_samples:
         samples = samples.take(np.random.default_rng(args.seed).choice(len(samples), args.max_samples, replace=False))
     (height_limit,) = heights
@@ -165,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     calibration = mask_model.finalize_metrics(mask_model.metric_counts(
         jnp.asarray(probability_learned), jnp.asarray(samples.probability), jnp.asarray(geometric)))
 
-    print(f"{len(samples)} {args.split} samples, {int(geometric.sum())} geometric cells, K = {draws}")
+    print(f"{len(samples)} {args.split} samples ({excluded} dropped as seen), {int(geometric.sum())} geometric cells, "
+          f"K = {draws}")
     print(f"{'labels':12s} {'mask':8s} {'IoU':>7s} {'prec':>7s} {'recall':>7s} {'false-stable':>13s}")
     for label in LABELS:
         for mask in MASKS:
@@ -175,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"learned calibration: ECE {calibration['ece']:.4f}")
     report = {
         "table": table, "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
-        "samples": len(samples), "geometric_cells": int(geometric.sum()), "num_draws": draws,
+        "samples": len(samples), "excluded_as_seen": excluded, "geometric_cells": int(geometric.sum()), "num_draws": draws,
         "split": args.split, "validation_fraction": fraction, "threshold": args.threshold,
         "data": [os.path.abspath(d) for d in args.data], "run": os.path.abspath(args.run),
         "model": model.config.to_json(), "device": jax.devices()[0].device_kind,

@@ -6,12 +6,15 @@
 2. Held-out data: `--eval-states` states of each policy from other seeds (other episodes), labelled
    with K = `--eval-draws` (>= 16: the denoised labels), in OUT/eval; samples whose heightmap and
    box the training data already holds (the empty pallet, early states) are dropped from it.
-3. `palletjax train-mask --data OUT/train --out OUT/run`.
-4. `experiments/mask_iou.py` on all of OUT/eval: support rule, CoM rule and the learned mask against
-   single-draw and denoised labels; JSON and picture in OUT.
+3. `palletjax train-mask --data OUT/train --out OUT/run` (the paper's 4 input planes) and, unless
+   `--extra-inputs` is given empty, the same with those extra planes into OUT/run_extra.
+4. `experiments/mask_iou.py` on all of OUT/eval for each run: support rule, CoM rule and the learned
+   mask against single-draw and denoised labels; OUT/mask_iou.json (and mask_iou_extra.json), pictures.
 
 The same as running `palletjax collect` six times and then the two commands, except that each K's
-labeller is compiled once (MJX compiles take most of a small run). A summary with the collection
+labeller is compiled once (MJX compiles take most of a small run). `--skip-collect` does steps 3 and 4
+on data already in OUT (labelled elsewhere, say on a GPU); step 4 drops, again, held-out samples
+whose heightmap and box are in OUT/train. A summary with the collection
 rates is written to OUT/pipeline.json.
 
     python experiments/mask_pipeline.py --out runs/mask_pipeline             # defaults: a GPU-sized run
@@ -41,11 +44,6 @@ POLICIES = ("random", "dbl", "hm")
 EVAL_SEED_OFFSET = 1000  # held-out episodes come from seeds seed + 1000 + policy index
 
 
-def model_inputs(samples: dataset.Samples) -> list[bytes]:
-    """What the network sees of each sample, as bytes: its heightmap and oriented box."""
-    return [samples.heightmap[i].tobytes() + samples.box_dims[i].tobytes() for i in range(len(samples))]
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, help="folder: train/, eval/, run/, JSON and picture")
@@ -60,7 +58,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-static", type=int, default=PhysicsConfig.max_static)
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--patience", type=int, default=5, help="epochs without a better validation IoU")
     parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128])
+    parser.add_argument("--extra-inputs", nargs="*", default=["support", "slack", "resting"], metavar="NAME",
+                        help="a second run with these input planes after the paper's 4 (none: no second run)")
+    parser.add_argument("--skip-collect", action="store_true",
+                        help="train and measure on the OUT/train and OUT/eval already there (say, labelled on a GPU)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if args.eval_draws < 1 or args.train_draws < 1 or args.train_states < 1 or args.eval_states < 1:
@@ -75,8 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     device = jax.devices()[0].device_kind
     summary = {"device": device, "args": vars(args), "collections": []}
     train_inputs: set[bytes] = set()
-    for split, states, draws, seed_base in (("train", args.train_states, args.train_draws, args.seed),
-                                            ("eval", args.eval_states, args.eval_draws, args.seed + EVAL_SEED_OFFSET)):
+    collections = () if args.skip_collect else (("train", args.train_states, args.train_draws, args.seed),
+                                                ("eval", args.eval_states, args.eval_draws, args.seed + EVAL_SEED_OFFSET))
+    for split, states, draws, seed_base in collections:
         physics_config = PhysicsConfig(num_draws=draws, contacts_per_free_body=args.contacts_per_free_body,
                                        max_free=args.max_free, max_static=args.max_static,
                                        free_tiers=default_tiers(args.max_free))
@@ -90,12 +95,11 @@ def main(argv: list[str] | None = None) -> int:
             seconds = time.perf_counter() - start
             dropped = 0
             if split == "eval":  # held out: no (heightmap, box) the network was trained on (the empty pallet...)
-                seen = model_inputs(samples)
-                keep = np.asarray([key not in train_inputs for key in seen])
+                keep = np.asarray([key not in train_inputs for key in dataset.model_input_keys(samples)], bool)
                 dropped = int((~keep).sum())
                 samples = samples.take(np.nonzero(keep)[0])
             else:
-                train_inputs.update(model_inputs(samples))
+                train_inputs.update(dataset.model_input_keys(samples))
             meta = {"policy": policy, "mask": "support", "stability": "support", "seed": seed, "states": states,
                     "orientations": list(orientations), "physics": dataclasses.asdict(physics_config),
                     "env": dataclasses.asdict(config), "device": device, "seconds": seconds}
@@ -113,20 +117,25 @@ def main(argv: list[str] | None = None) -> int:
                   f"({seconds:.1f} s incl. compile) [{device}]", flush=True)
             atomic_write_json(os.path.join(args.out, "pipeline.json"), summary)
 
-    run = os.path.join(args.out, "run")
-    start = time.perf_counter()
-    code = cli.main(["train-mask", "--data", os.path.join(args.out, "train"), "--out", run, "--epochs", str(args.epochs),
-              "--batch-size", str(args.batch_size), "--features", *map(str, args.features), "--seed", str(args.seed)])
-    summary["train_seconds"] = time.perf_counter() - start
-    if code != 0:
-        raise SystemExit(f"train-mask failed with status {code}")
-    atomic_write_json(os.path.join(args.out, "pipeline.json"), summary)
-
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import mask_iou
 
-    mask_iou.main(["--data", os.path.join(args.out, "eval"), "--run", run, "--split", "all",
-                   "--out", os.path.join(args.out, "mask_iou.json"), "--picture", os.path.join(args.out, "mask_iou.png")])
+    runs = {"": []} | ({"_extra": ["--extra-inputs", *args.extra_inputs]} if args.extra_inputs else {})
+    for suffix, extra in runs.items():
+        run = os.path.join(args.out, "run" + suffix)
+        start = time.perf_counter()
+        code = cli.main(["train-mask", "--data", os.path.join(args.out, "train"), "--out", run, "--epochs",
+                         str(args.epochs), "--batch-size", str(args.batch_size), "--lr", str(args.lr),
+                         "--patience", str(args.patience), "--features", *map(str, args.features),
+                         "--seed", str(args.seed), *extra])
+        summary["train_seconds" + suffix] = time.perf_counter() - start
+        if code != 0:
+            raise SystemExit(f"train-mask {' '.join(extra)} failed with status {code}")
+        atomic_write_json(os.path.join(args.out, "pipeline.json"), summary)
+        mask_iou.main(["--data", os.path.join(args.out, "eval"), "--run", run, "--split", "all",
+                       "--exclude-seen", os.path.join(args.out, "train"),
+                       "--out", os.path.join(args.out, f"mask_iou{suffix}.json"),
+                       "--picture", os.path.join(args.out, f"mask_iou{suffix}.png")])
     return 0
 
 

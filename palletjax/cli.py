@@ -202,7 +202,8 @@ def train_mask(args: argparse.Namespace) -> int:
     validation_samples = dataset.split(samples, "validation", args.validation_fraction)
     length, width = samples.grid
     model_config = mask_model.MaskModelConfig(length, width, store.height_limit or args.height_limit,
-                                              features=tuple(args.features))
+                                              features=tuple(args.features), extra_inputs=tuple(args.extra_inputs),
+                                              max_footprint=int(samples.box_dims.max()))
     train_config = mask_model.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr,
                                           patience=args.patience, positive_weight=args.positive_weight,
                                           seed=args.seed)
@@ -275,6 +276,9 @@ def build_parser() -> argparse.ArgumentParser:
     train_mask_parser.add_argument("--positive-weight", type=float, default=1.0, help="BCE weight of the stable class")
     train_mask_parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128],
                                    help="U-Net channels per level (default 32 64 128)")
+    train_mask_parser.add_argument("--extra-inputs", nargs="*", default=[], metavar="NAME",
+                                   help="input planes after the paper's 4: names from palletjax.mask_model.EXTRA_INPUTS "
+                                        "(support, slack, resting)")
     train_mask_parser.add_argument("--validation-fraction", type=float, default=0.1,
                                    help="share of episodes held out (default 0.1)")
     train_mask_parser.add_argument("--height-limit", type=int, default=25,

@@ -168,6 +168,13 @@ def sample_hashes(samples: Samples) -> np.ndarray:
     return np.asarray(hashes, dtype="U64")
 
 
+def model_input_keys(samples: Samples) -> np.ndarray:
+    """(M,) bytes of what a mask network sees of each sample, its heightmap and oriented box: two
+    samples with equal keys are the same input (say, the empty pallet in two episodes)."""
+    return np.asarray([samples.heightmap[i].tobytes() + samples.box_dims[i].astype(np.int32).tobytes()
+                       for i in range(len(samples))], dtype=object)
+
+
 def first_occurrences(hashes: np.ndarray, exclude: Iterable[str] = ()) -> np.ndarray:
     """(M,) bool: the first sample of each hash, and none whose hash is in `exclude`."""
     seen = set(exclude)

@@ -6,8 +6,11 @@ that orbax saves and optax updates with no module state to split or merge. The n
 normalisation layers: BatchNorm would add state, and GroupNorm / InstanceNorm subtract the spatial
 mean, which is exactly where the box planes (constant over the grid) put their information.
 
-Input: 4 planes over the pallet grid: heightmap / H, and the oriented box's l / L, w / W, h / H
-broadcast over the grid. The grid is padded up to a multiple of 2^depth (25 -> 28 for two poolings;
+Input: 4 planes over the pallet grid, the paper's: heightmap / H, and the oriented box's l / L,
+w / W, h / H broadcast over the grid. `extra_inputs` adds planes the geometry derives from the same
+(heightmap, box), per corner cell (`EXTRA_INPUTS`): the supported fraction of the base, the centre's
+signed distance inside the support hull, and the resting height; they cost one `placement_features`
+pass per mask and are measured against the 4 planes in the mask experiment. The grid is padded up to a multiple of 2^depth (25 -> 28 for two poolings;
 the pad reads as a wall at the height limit) and the output is cropped back to (L, W) logits.
 Loss and metrics count only geometrically feasible cells: the rest are infeasible by construction.
 
@@ -35,6 +38,13 @@ from palletjax import checkpoint, geometry
 from palletjax.types import EnvConfig, Observation
 
 NUM_BINS = 10  # calibration bins over the predicted probability
+# Extra input planes, each per corner cell of the (heightmap, oriented box) pair, in [-1, 1]:
+EXTRA_INPUTS = {
+    "support": "footprint cells at the resting height / footprint area",
+    "slack": "centre of mass's distance inside the support hull, in, clipped to +-SLACK_SCALE, / SLACK_SCALE",
+    "resting": "resting height (max height under the footprint) / H",
+}
+SLACK_SCALE = 4.0  # in
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,19 +55,43 @@ class MaskModelConfig:
     pallet_width: int = 25  # W, cells
     height_limit: int = 25  # H, inches: normalises heights
     features: tuple[int, ...] = (32, 64, 128)  # channels per level; len - 1 poolings
+    extra_inputs: tuple[str, ...] = ()  # names from EXTRA_INPUTS, planes after the paper's 4
+    # K, inches: bounds every box side the extra planes are computed for (None: the pallet's longer side)
+    max_footprint: int | None = None
 
     def __post_init__(self) -> None:
-        for name in ("pallet_length", "pallet_width", "height_limit"):
+        for name in ("pallet_length", "pallet_width", "height_limit", "max_footprint"):
             value = getattr(self, name)
+            if name == "max_footprint" and value is None:
+                continue
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"MaskModelConfig.{name} must be a positive integer, got {value!r}")
         if len(self.features) < 1 or any(not isinstance(f, int) or f < 1 for f in self.features):
             raise ValueError(f"MaskModelConfig.features must be positive integers, got {self.features!r}")
+        unknown = [name for name in self.extra_inputs if name not in EXTRA_INPUTS]
+        if unknown or len(set(self.extra_inputs)) != len(self.extra_inputs):
+            raise ValueError(f"MaskModelConfig.extra_inputs must be distinct names from {sorted(EXTRA_INPUTS)}, "
+                             f"got {self.extra_inputs!r}")
+        if self.max_footprint is not None and self.max_footprint > max(self.pallet_length, self.pallet_width):
+            raise ValueError(f"MaskModelConfig.max_footprint must be in 1..{max(self.pallet_length, self.pallet_width)} "
+                             f"(the pallet's longer side), got {self.max_footprint}")
 
     @classmethod
     def for_env(cls, config: EnvConfig, **kwargs) -> "MaskModelConfig":
-        """The network for an environment's grid."""
-        return cls(config.pallet_length, config.pallet_width, config.height_limit, **kwargs)
+        """The network for an environment's grid and box set."""
+        return cls(config.pallet_length, config.pallet_width, config.height_limit,
+                   **{"max_footprint": config.max_footprint, **kwargs})
+
+    @property
+    def num_inputs(self) -> int:
+        """Input planes: heightmap, l, w, h, then the extra ones."""
+        return 4 + len(self.extra_inputs)
+
+    def geometry_config(self) -> EnvConfig:
+        """An EnvConfig with this grid, H and footprint bound: all `geometry.placement_features` reads."""
+        return EnvConfig(pallet_length=self.pallet_length, pallet_width=self.pallet_width,
+                         height_limit=self.height_limit, box_counts=(1,),
+                         box_sizes=((self.max_footprint or max(self.pallet_length, self.pallet_width), 1, 1),))
 
     @property
     def depth(self) -> int:
@@ -71,11 +105,12 @@ class MaskModelConfig:
         return (math.ceil(self.pallet_length / step) * step, math.ceil(self.pallet_width / step) * step)
 
     def to_json(self) -> dict:
-        return {**dataclasses.asdict(self), "features": list(self.features)}
+        return {**dataclasses.asdict(self), "features": list(self.features), "extra_inputs": list(self.extra_inputs)}
 
     @classmethod
     def from_json(cls, payload: dict) -> "MaskModelConfig":
-        return cls(**{**payload, "features": tuple(payload["features"])})
+        return cls(**{**payload, "features": tuple(payload["features"]),
+                      "extra_inputs": tuple(payload.get("extra_inputs", ()))})
 
 
 class _ConvBlock(nn.Module):
@@ -118,21 +153,38 @@ class MaskModel:
         self.network = UNet(config.features)
 
     def inputs(self, heightmaps: jax.Array, boxes: jax.Array) -> jax.Array:
-        """(B, L, W) int heights, (B, 3) oriented dims -> (B, L', W', 4) float32 normalised planes."""
+        """(B, L, W) int heights, (B, 3) oriented dims -> (B, L', W', C) float32 normalised planes."""
         config = self.config
         scale = jnp.array([config.pallet_length, config.pallet_width, config.height_limit], jnp.float32)
         height = heightmaps.astype(jnp.float32) / config.height_limit
-        pad_x = config.padded_shape[0] - config.pallet_length
-        pad_y = config.padded_shape[1] - config.pallet_width
-        height = jnp.pad(height, ((0, 0), (0, pad_x), (0, pad_y)), constant_values=1.0)  # a wall
+        pad = ((0, 0), (0, config.padded_shape[0] - config.pallet_length), (0, config.padded_shape[1] - config.pallet_width))
+        height = jnp.pad(height, pad, constant_values=1.0)  # a wall
         box = boxes.astype(jnp.float32) / scale  # (B, 3)
-        planes = jnp.broadcast_to(box[:, None, None, :], (*height.shape, 3))
-        return jnp.concatenate([height[..., None], planes], axis=-1)
+        planes = [height[..., None], jnp.broadcast_to(box[:, None, None, :], (*height.shape, 3))]
+        if config.extra_inputs:
+            extra = jax.vmap(self._extra_planes)(heightmaps, boxes)  # (B, L, W, E)
+            planes.append(jnp.pad(extra, (*pad, (0, 0))))  # 0 off the pallet
+        return jnp.concatenate(planes, axis=-1)
+
+    def _extra_planes(self, heightmap: jax.Array, box: jax.Array) -> jax.Array:
+        """(L, W) heights, (3,) oriented dims -> (L, W, E) float32 planes named by `extra_inputs`."""
+        config = self.config
+        box = box.astype(jnp.int32)
+        features = geometry.placement_features(heightmap.astype(jnp.int32), box, config.geometry_config(),
+                                               with_com="slack" in config.extra_inputs)
+        area = (box[0] * box[1]).astype(jnp.float32)
+        planes = {
+            "support": lambda: features.support_count.astype(jnp.float32) / jnp.maximum(area, 1.0),
+            "slack": lambda: jnp.clip(features.com_slack, -SLACK_SCALE, SLACK_SCALE) / SLACK_SCALE,
+            "resting": lambda: features.resting_height.astype(jnp.float32) / config.height_limit,
+        }
+        stacked = jnp.stack([planes[name]() for name in config.extra_inputs], axis=-1)
+        return jnp.where(features.geometric[..., None], stacked, 0.0)  # off-pallet values are meaningless
 
     def init(self, key: jax.Array) -> Any:
         """Fresh parameters."""
-        heightmaps = jnp.zeros((1, self.config.pallet_length, self.config.pallet_width), jnp.int32)
-        return _compiled_init(self.config)(key, self.inputs(heightmaps, jnp.ones((1, 3), jnp.int32)))
+        shape = (1, *self.config.padded_shape, self.config.num_inputs)
+        return _compiled_init(self.config)(key, jnp.zeros(shape, jnp.float32))
 
     def logits(self, params, heightmaps: jax.Array, boxes: jax.Array) -> jax.Array:
         """(B, L, W) int32 heightmaps, (B, 3) int32 oriented boxes -> (B, L, W) float32 logits."""

@@ -100,6 +100,29 @@ def test_input_planes_are_normalised():
     np.testing.assert_allclose(planes[0, 2, 3, 1:], [3 / 6, 2 / 5, 5 / 10])
 
 
+def test_extra_input_planes_on_a_hand_built_scene():
+    # A 2 x 2 tower 3 high in the corner of a 6 x 5 pallet; a 4 x 2 x 1 box with its corner on (0, 0)
+    # rests on the tower (half its base supported, centre at x = 2 on the tower's edge), on (2, 0)
+    # on the floor beside it (all of its base supported, centre 1 in inside the hull's nearest edge).
+    config = MaskModelConfig(6, 5, 10, features=(8, 8), extra_inputs=("support", "slack", "resting"), max_footprint=4)
+    heightmap = np.zeros((1, 6, 5), np.int32)
+    heightmap[0, :2, :2] = 3
+    planes = np.asarray(MaskModel(config).inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 1]])))
+    assert planes.shape == (1, 6, 6, 7)
+    np.testing.assert_allclose(planes[0, 0, 0, 4:], [0.5, 0.0, 0.3], atol=1e-6)  # support, slack / 4, resting / H
+    np.testing.assert_allclose(planes[0, 2, 0, 4:], [1.0, 1.0 / mask_model.SLACK_SCALE, 0.0], atol=1e-6)
+    assert np.all(planes[0, 3:, :, 4:] == 0.0) and np.all(planes[0, :, 5, 4:] == 0.0)  # off the pallet, padding
+    np.testing.assert_array_equal(planes[..., :4], MaskModel(dataclasses.replace(config, extra_inputs=())).inputs(
+        jnp.asarray(heightmap), jnp.array([[4, 2, 1]])))  # the paper's 4 planes are unchanged
+    # Rebuilt from JSON (as checkpoints store it), and bad names refused.
+    assert MaskModelConfig.from_json(json.loads(json.dumps(config.to_json()))) == config
+    with pytest.raises(ValueError, match="extra_inputs"):
+        MaskModelConfig(extra_inputs=("height",))
+    with pytest.raises(ValueError, match="max_footprint must be in 1..25"):
+        MaskModelConfig(max_footprint=30)
+    assert MaskModelConfig.for_env(BUFFER_CONFIG).max_footprint == 3
+
+
 def test_predict_and_buffer_mask_trace_once_and_are_deterministic():
     model = MaskModel(TINY_MODEL)
     params = model.init(jax.random.PRNGKey(0))
@@ -247,6 +270,12 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert "resumed" in out
     assert len(json.load(open(os.path.join(run, "metrics.json")))["history"]) == 2
     assert main(["train-mask", "--data", data, "--out", run, "--lr", "0"]) == 2
+    assert main([*argv[:4], str(tmp_path / "other"), "--extra-inputs", "height"]) == 2
+    assert "extra_inputs must be distinct names from ['resting', 'slack', 'support']" in capsys.readouterr().err
+    extra_run = str(tmp_path / "run_extra")
+    assert main([*argv[:4], extra_run, *argv[5:], "--extra-inputs", "support", "slack"]) == 0
+    saved = json.load(open(os.path.join(extra_run, "metrics.json")))["model"]
+    assert saved["extra_inputs"] == ["support", "slack"] and saved["max_footprint"] == 3
 
     # The measurement script runs on the result: every mask against both label kinds, JSON out.
     spec = importlib.util.spec_from_file_location(
@@ -255,6 +284,8 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     spec.loader.exec_module(mask_iou)
     out = str(tmp_path / "mask_iou.json")
     assert mask_iou.main(["--data", data, "--run", run, "--split", "all", "--out", out]) == 0
+    assert mask_iou.main(["--data", data, "--run", extra_run, "--split", "all", "--out", out + ".extra"]) == 0
+    assert json.load(open(out + ".extra"))["model"]["extra_inputs"] == ["support", "slack"]
     table = json.load(open(out))["table"]["all"]
     assert set(table) == {"denoised", "single_draw"} and set(table["denoised"]) == {"support", "com", "learned"}
     # The labels are the support rule itself: the support mask scores exactly 1 against them.
