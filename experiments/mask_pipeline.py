@@ -12,10 +12,12 @@
    mask against single-draw and denoised labels; OUT/mask_iou.json (and mask_iou_extra.json), pictures.
 
 The same as running `palletjax collect` six times and then the two commands, except that each K's
-labeller is compiled once (MJX compiles take most of a small run). `--skip-collect` does steps 3 and 4
-on data already in OUT (labelled elsewhere, say on a GPU); step 4 drops, again, held-out samples
-whose heightmap and box are in OUT/train. A summary with the collection
-rates is written to OUT/pipeline.json.
+labeller is compiled once (MJX compiles take most of a small run). The steps can run apart, say
+the labelling on a GPU in two calls and the training on any machine: `--collect train --skip-train`,
+then `--collect eval --skip-train` (held out against the OUT/train already there), then `--collect`
+(nothing) to train and measure on OUT as it stands; step 4 drops, again, held-out samples whose
+heightmap and box are in OUT/train. A summary with the collection
+rates is written to OUT/pipeline.json (OUT/pipeline-<steps>.json for a run of some of the steps).
 
     python experiments/mask_pipeline.py --out runs/mask_pipeline             # defaults: a GPU-sized run
     python experiments/mask_pipeline.py --out /tmp/mp --train-states 6 --eval-states 3 --train-draws 1 \\
@@ -63,8 +65,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128])
     parser.add_argument("--extra-inputs", nargs="*", default=["support", "slack", "resting"], metavar="NAME",
                         help="a second run with these input planes after the paper's 4 (none: no second run)")
-    parser.add_argument("--skip-collect", action="store_true",
-                        help="train and measure on the OUT/train and OUT/eval already there (say, labelled on a GPU)")
+    parser.add_argument("--collect", nargs="*", choices=("train", "eval"), default=["train", "eval"],
+                        help="which splits to collect (none: train and measure on the OUT/train and OUT/eval "
+                             "already there, say labelled on a GPU)")
+    parser.add_argument("--skip-train", action="store_true", help="stop after collecting")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     if args.eval_draws < 1 or args.train_draws < 1 or args.train_states < 1 or args.eval_states < 1:
@@ -78,9 +82,16 @@ def main(argv: list[str] | None = None) -> int:
     env = Palletization(config, stability="support", with_com_mask=False)
     device = jax.devices()[0].device_kind
     summary = {"device": device, "args": vars(args), "collections": []}
+    steps = [*args.collect, *([] if args.skip_train else ["train-mask"])]  # names the summary of a partial run
+    summary_path = os.path.join(args.out, "pipeline.json" if steps == ["train", "eval", "train-mask"]
+                                else f"pipeline-{'-'.join(steps) or 'nothing'}.json")
     train_inputs: set[bytes] = set()
-    collections = () if args.skip_collect else (("train", args.train_states, args.train_draws, args.seed),
-                                                ("eval", args.eval_states, args.eval_draws, args.seed + EVAL_SEED_OFFSET))
+    if "eval" in args.collect and "train" not in args.collect:  # held out from a train split collected before
+        existing = dataset.Dataset(os.path.join(args.out, "train")).load()
+        train_inputs.update(dataset.model_input_keys(existing) if existing is not None else ())
+    collections = [(split, *settings) for split, settings in (
+        ("train", (args.train_states, args.train_draws, args.seed)),
+        ("eval", (args.eval_states, args.eval_draws, args.seed + EVAL_SEED_OFFSET))) if split in args.collect]
     for split, states, draws, seed_base in collections:
         physics_config = PhysicsConfig(num_draws=draws, contacts_per_free_body=args.contacts_per_free_body,
                                        max_free=args.max_free, max_static=args.max_static,
@@ -115,7 +126,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"stable, {stats['simulated_cells']} of {stats['geometric_cells']} feasible cells simulated, "
                   f"{row['geometric_cells_per_s']:.0f} feasible cells/s, {row['rollouts_per_s']:.0f} rollouts/s "
                   f"({seconds:.1f} s incl. compile) [{device}]", flush=True)
-            atomic_write_json(os.path.join(args.out, "pipeline.json"), summary)
+            atomic_write_json(summary_path, summary)
+    if args.skip_train:
+        return 0
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import mask_iou
@@ -131,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         summary["train_seconds" + suffix] = time.perf_counter() - start
         if code != 0:
             raise SystemExit(f"train-mask {' '.join(extra)} failed with status {code}")
-        atomic_write_json(os.path.join(args.out, "pipeline.json"), summary)
+        atomic_write_json(summary_path, summary)
         mask_iou.main(["--data", os.path.join(args.out, "eval"), "--run", run, "--split", "all",
                        "--exclude-seen", os.path.join(args.out, "train"),
                        "--out", os.path.join(args.out, f"mask_iou{suffix}.json"),

@@ -290,3 +290,30 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert set(table) == {"denoised", "single_draw"} and set(table["denoised"]) == {"support", "com", "learned"}
     # The labels are the support rule itself: the support mask scores exactly 1 against them.
     assert table["denoised"]["support"]["iou"] == 1.0 and table["denoised"]["support"]["false_stable_rate"] == 0.0
+
+
+def test_mask_pipeline_trains_and_scores_data_labelled_elsewhere(tmp_path):
+    """`--collect` with no split: both runs (4 planes, and extra planes) train on OUT/train and are
+    scored on OUT/eval, minus the held-out samples whose heightmap and box the training data holds."""
+    train, held_out = hand_built_scenes(8, seed=3), hand_built_scenes(6, seed=4)
+    held_out = dataset.concatenate([held_out, train.take(np.arange(2))])  # two inputs seen in training
+    held_out = held_out.replace(episode=np.arange(len(held_out)) + 100)
+    seen = sum(any(np.array_equal(h, t) and np.array_equal(b, d) for t, d in zip(train.heightmap, train.box_dims))
+               for h, b in zip(held_out.heightmap, held_out.box_dims))
+    assert seen >= 2
+    out = tmp_path / "pipeline"
+    dataset.Dataset(str(out / "train")).append(train.replace(episode=np.arange(8) * 7), SCENE_CONFIG)
+    dataset.Dataset(str(out / "eval")).append(held_out, SCENE_CONFIG)
+    spec = importlib.util.spec_from_file_location(
+        "mask_pipeline", os.path.join(os.path.dirname(__file__), "..", "experiments", "mask_pipeline.py"))
+    pipeline = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pipeline)
+    # The network, learning rate and batch size of the train-mask test: its compiled steps are reused.
+    assert pipeline.main(["--out", str(out), "--collect", "--epochs", "1", "--batch-size", "2", "--lr", "3e-3",
+                          "--features", "16", "32", "--extra-inputs", "support", "slack"]) == 0
+    for name, extra in (("mask_iou.json", []), ("mask_iou_extra.json", ["support", "slack"])):
+        report = json.load(open(out / name))
+        assert report["excluded_as_seen"] == seen and report["samples"] == len(held_out) - seen
+        assert report["model"]["extra_inputs"] == extra
+    assert json.load(open(out / "pipeline-train-mask.json"))["collections"] == []
+
