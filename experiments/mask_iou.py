@@ -61,6 +61,7 @@ def analytic_masks(samples: dataset.Samples, height_limit: int, batch_size: int 
 
 def learned_probability(model: mask_model.MaskModel, params, samples: dataset.Samples, batch_size: int = 512):
     """(M, L, W) float32 predicted stability probability."""
+    model.config.check_boxes(samples.box_dims, "the samples' box_dims")
     predict = jax.jit(model.predict)
     out = []
     for begin in range(0, len(samples), batch_size):
@@ -145,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.exclude_seen:
         seen = set()
         for folder in args.exclude_seen:
+            if not os.path.exists(os.path.join(folder, dataset.INDEX_NAME)):
+                raise SystemExit(f"--exclude-seen {folder}: not a dataset (no {dataset.INDEX_NAME})")
             other = dataset.Dataset(folder).load()
             seen.update(dataset.model_input_keys(other) if other is not None else ())
         keep = np.asarray([key not in seen for key in dataset.model_input_keys(samples)], bool)

@@ -39,6 +39,7 @@ from palletjax import cli, dataset
 from palletjax.env import Palletization
 from palletjax.heuristics import make_planner
 from palletjax.io import atomic_write_json
+from palletjax.mask_model import MaskModelConfig
 from palletjax.physics import Labeller, PhysicsConfig, default_tiers
 from palletjax.types import EnvConfig
 
@@ -73,8 +74,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.eval_draws < 1 or args.train_draws < 1 or args.train_states < 1 or args.eval_states < 1:
         raise SystemExit("--train-states, --eval-states, --train-draws and --eval-draws must be >= 1")
+    for name, low in (("epochs", 1), ("batch_size", 1), ("patience", 1)):  # before any labelling is spent
+        if getattr(args, name) < low:
+            raise SystemExit(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    if not args.lr > 0:
+        raise SystemExit(f"--lr must be > 0, got {args.lr}")
     try:
         orientations = cli._parse_orientations(args.orientations)
+        MaskModelConfig(features=tuple(args.features), extra_inputs=tuple(args.extra_inputs))
     except ValueError as error:
         raise SystemExit(str(error)) from None
 

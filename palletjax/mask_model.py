@@ -60,6 +60,9 @@ class MaskModelConfig:
     max_footprint: int | None = None
 
     def __post_init__(self) -> None:
+        for name in ("features", "extra_inputs"):  # lists (from JSON or a caller) as tuples: the config is a cache key
+            if isinstance(getattr(self, name), list):
+                object.__setattr__(self, name, tuple(getattr(self, name)))
         for name in ("pallet_length", "pallet_width", "height_limit", "max_footprint"):
             value = getattr(self, name)
             if name == "max_footprint" and value is None:
@@ -78,9 +81,10 @@ class MaskModelConfig:
 
     @classmethod
     def for_env(cls, config: EnvConfig, **kwargs) -> "MaskModelConfig":
-        """The network for an environment's grid and box set."""
+        """The network for an environment's grid and box set (any box side may become a footprint side)."""
+        bound = min(config.max_footprint, max(config.pallet_length, config.pallet_width))
         return cls(config.pallet_length, config.pallet_width, config.height_limit,
-                   **{"max_footprint": config.max_footprint, **kwargs})
+                   **{"max_footprint": bound, **kwargs})
 
     @property
     def num_inputs(self) -> int:
@@ -90,8 +94,7 @@ class MaskModelConfig:
     def geometry_config(self) -> EnvConfig:
         """An EnvConfig with this grid, H and footprint bound: all `geometry.placement_features` reads."""
         return EnvConfig(pallet_length=self.pallet_length, pallet_width=self.pallet_width,
-                         height_limit=self.height_limit, box_counts=(1,),
-                         box_sizes=((self.max_footprint or max(self.pallet_length, self.pallet_width), 1, 1),))
+                         height_limit=self.height_limit, box_counts=(1,), box_sizes=((self.footprint_bound, 1, 1),))
 
     @property
     def depth(self) -> int:
@@ -103,6 +106,21 @@ class MaskModelConfig:
         """(L', W'): the grid rounded up to a multiple of 2^depth."""
         step = 2**self.depth
         return (math.ceil(self.pallet_length / step) * step, math.ceil(self.pallet_width / step) * step)
+
+    @property
+    def footprint_bound(self) -> int:
+        """K: the longest footprint side the extra planes are computed for."""
+        return self.max_footprint or max(self.pallet_length, self.pallet_width)
+
+    def check_boxes(self, box_dims: np.ndarray, field: str = "box_dims") -> None:
+        """Raise if an oriented box's footprint side exceeds K: its extra planes would be computed over
+        a truncated footprint (a host check; the planes are computed under jit and cannot raise)."""
+        if not self.extra_inputs or len(box_dims) == 0:
+            return
+        longest = int(np.max(np.asarray(box_dims)[:, :2]))
+        if longest > self.footprint_bound:
+            raise ValueError(f"{field}: a footprint side of {longest} in exceeds the model's max_footprint "
+                             f"{self.footprint_bound}; its extra input planes need sides in 1..{self.footprint_bound}")
 
     def to_json(self) -> dict:
         return {**dataclasses.asdict(self), "features": list(self.features), "extra_inputs": list(self.extra_inputs)}
@@ -179,7 +197,7 @@ class MaskModel:
             "resting": lambda: features.resting_height.astype(jnp.float32) / config.height_limit,
         }
         stacked = jnp.stack([planes[name]() for name in config.extra_inputs], axis=-1)
-        return jnp.where(features.geometric[..., None], stacked, 0.0)  # off-pallet values are meaningless
+        return jnp.where(features.geometric[..., None], stacked, 0.0)  # 0 where the box leaves the pallet or H
 
     def init(self, key: jax.Array) -> Any:
         """Fresh parameters."""
@@ -398,6 +416,7 @@ def _compiled_eval_step(model_config: MaskModelConfig):
 
 def evaluate(model: MaskModel, params, data, batch_size: int = 256) -> dict:
     """Metrics of `params` on every sample of `data` (host loop over fixed-size batches)."""
+    model.config.check_boxes(data.box_dims)
     eval_step = _compiled_eval_step(model.config)
     count = len(data.heightmap)
     total = None
@@ -451,6 +470,9 @@ def train(
     count = len(train_data.heightmap)
     if count == 0:
         raise ValueError("train_data is empty")
+    model.config.check_boxes(train_data.box_dims, "train_data.box_dims")
+    if validation_data is not None:
+        model.config.check_boxes(validation_data.box_dims, "validation_data.box_dims")
     optimizer = make_optimizer(config)
     train_step = _compiled_train_step(model.config, config.learning_rate, config.positive_weight)
     params = model.init(jax.random.PRNGKey(config.seed))
@@ -462,7 +484,7 @@ def train(
     if checkpointer is not None and checkpointer.latest_step() is not None:
         template = {"params": params, "opt_state": opt_state, "best_params": params, "step": 0}
         state, saved = checkpointer.restore(template)
-        if saved["model"] != model.config.to_json():
+        if MaskModelConfig.from_json(saved["model"]) != model.config:  # payloads of older versions lack new fields
             raise ValueError(
                 f"checkpoint in {checkpoint_dir} is for model {saved['model']}, not {model.config.to_json()}"
             )

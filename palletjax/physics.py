@@ -659,7 +659,8 @@ class Labels(NamedTuple):
 
 
 class Labeller:
-    """Labels every cell of many (state, oriented box) pairs: compiled once per chunk size.
+    """Labels every cell of many (state, oriented box) pairs: the rollouts compile once per scene size,
+    chunk shape (`_bucket`: at most 4) and pair-count bucket (a power of two).
 
     Rollouts are sharded over `devices` (default: every visible device, on every host after
     `jax.distributed.initialize()`): each batch of cells is split evenly along a one-axis `Mesh`, the
@@ -724,7 +725,7 @@ class Labeller:
 
     def plan(self, states: EnvState, dims: jax.Array) -> CellPlan:
         """Which cells of each pair need simulating: CellPlan of (P, L, W) arrays."""
-        count = len(dims)
+        count = _check_pairs(states, dims)
         states, dims = _pad_pairs((states, jnp.asarray(dims, jnp.int32)), count)
         return jax.tree.map(lambda leaf: leaf[:count], self._plan(states, dims))
 
@@ -733,6 +734,10 @@ class Labeller:
     ) -> np.ndarray:
         """Simulate the given (pair index, flat cell) list: (M,) each -> (M, K) bool stable, in chunks."""
         pair, cell = np.asarray(pair, np.int32), np.asarray(cell, np.int32)
+        count = _check_pairs(states, dims, masses)
+        if len(pair) != len(cell) or (len(pair) and not (0 <= pair.min() and pair.max() < count)):
+            raise ValueError(f"pair and cell must have one length and pair indices in 0..{count - 1}, got "
+                             f"{len(pair)} and {len(cell)} entries, pairs {pair.min(initial=0)}..{pair.max(initial=0)}")
         # P padded to a power of two: a new number of pairs reuses the compiled rollouts (pair
         # indices, and so the draws, are unchanged).
         states, dims, masses = _pad_pairs((states, jnp.asarray(dims, jnp.int32), jnp.asarray(masses, jnp.float32)),
@@ -744,11 +749,15 @@ class Labeller:
         stable = np.zeros((len(pair), self.config.num_draws), bool)
         sizes = self.config.scene_sizes
         if len(sizes) > 1 and len(pair):
-            padded = 1 << max(0, (len(pair) - 1).bit_length())  # a power of two: few compilations
-            pair_padded, cell_padded = np.zeros(padded, np.int32), np.zeros(padded, np.int32)
-            pair_padded[: len(pair)], cell_padded[: len(pair)] = pair, cell
-            needed = np.asarray(self._free_needed(states, dims, jnp.asarray(pair_padded), jnp.asarray(cell_padded)))
-            tier = np.searchsorted(np.asarray(sizes), np.minimum(needed[: len(pair)], sizes[-1]))
+            chunk = self.config.max_rollouts_per_call
+            needed = []
+            for begin in range(0, len(pair), chunk):  # chunks of `_bucket` shapes: at most 4 compilations
+                size = min(chunk, len(pair) - begin)
+                pair_padded, cell_padded = np.zeros((2, _bucket(size, chunk)), np.int32)
+                pair_padded[:size], cell_padded[:size] = pair[begin : begin + size], cell[begin : begin + size]
+                out = self._free_needed(states, dims, jnp.asarray(pair_padded), jnp.asarray(cell_padded))
+                needed.append(np.asarray(out)[:size])
+            tier = np.searchsorted(np.asarray(sizes), np.minimum(np.concatenate(needed), sizes[-1]))
         else:
             tier = np.zeros(len(pair), np.int64)
         for index, size in enumerate(sizes):
@@ -801,16 +810,30 @@ def _gather(array: jax.Array) -> np.ndarray:
 
 
 def _bucket(size: int, chunk: int) -> int:
-    """The batch shape for `size` rollouts: `chunk` / 4^j for the least j that holds them, j <= 3. A
-    scene size then compiles for at most 4 shapes (each compilation costs seconds to a minute on a
-    GPU: a short `collect` run that met a new shape in every call spent most of its time compiling);
-    a partial chunk is padded at most 4-fold, or up to chunk / 64."""
+    """The batch shape for `size` (<= chunk) rollouts: the smallest of chunk, chunk // 4, chunk // 16
+    and chunk // 64 that holds them. A scene size then compiles for at most 4 chunk shapes per
+    pair-count bucket (each compilation costs seconds to a minute on a GPU: a short `collect` run
+    that met a new shape in every call spent most of its time compiling); the price is padding a
+    partial chunk up to 4-fold (or up to chunk // 64)."""
     padded = chunk
     for _ in range(3):
         if size > padded // 4 or padded // 4 < 1:
             break
         padded //= 4
     return padded
+
+
+def _check_pairs(states: EnvState, dims, masses=None) -> int:
+    """P, the number of (state, box) pairs, checked on the host: every leaf of `states` (and `masses`)
+    must have P rows, P >= 1 (padding would otherwise clamp or drop pairs silently)."""
+    count = len(dims)
+    if count < 1:
+        raise ValueError("dims: at least one (state, box) pair is needed, got 0")
+    for name, tree in (("states", states), ("masses", masses)):
+        rows = {int(np.shape(leaf)[0]) for leaf in jax.tree.leaves(tree)} if tree is not None else set()
+        if rows - {count}:
+            raise ValueError(f"{name}: every leaf must have {count} rows (one per pair in dims), got {sorted(rows)}")
+    return count
 
 
 def _pad_pairs(tree, count: int):

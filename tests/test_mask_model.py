@@ -121,6 +121,15 @@ def test_extra_input_planes_on_a_hand_built_scene():
     with pytest.raises(ValueError, match="max_footprint must be in 1..25"):
         MaskModelConfig(max_footprint=30)
     assert MaskModelConfig.for_env(BUFFER_CONFIG).max_footprint == 3
+    # A box's height counts (it may be turned onto its side), but never beyond the pallet's longer side.
+    tall = EnvConfig(pallet_length=10, pallet_width=10, height_limit=25, box_sizes=((4, 4, 20),), box_counts=(1,))
+    assert MaskModelConfig.for_env(tall).max_footprint == 10
+    assert MaskModelConfig(extra_inputs=["support"], features=[8, 16]).extra_inputs == ("support",)  # lists as tuples
+    # A footprint longer than K would be truncated in the planes: refused on the host.
+    config.check_boxes(np.array([[4, 2, 1], [2, 4, 9]]))
+    with pytest.raises(ValueError, match="box_dims: a footprint side of 5 in exceeds the model's max_footprint 4"):
+        config.check_boxes(np.array([[4, 2, 1], [5, 2, 1]]))
+    dataclasses.replace(config, extra_inputs=()).check_boxes(np.array([[5, 2, 1]]))  # no extra planes: no limit
 
 
 def test_predict_and_buffer_mask_trace_once_and_are_deterministic():
@@ -226,6 +235,13 @@ def test_checkpoint_round_trip(tmp_path):
         assert empty.latest_step() is None
         with pytest.raises(FileNotFoundError):
             empty.restore(template)
+
+
+def test_a_model_config_of_an_older_version_matches_the_current_one():
+    # Checkpoints written before extra_inputs / max_footprint existed hold neither key; they rebuild,
+    # and resume, as the 4-plane model they are.
+    payload = {key: value for key, value in TINY_MODEL.to_json().items() if key not in ("extra_inputs", "max_footprint")}
+    assert MaskModelConfig.from_json(payload) == TINY_MODEL
 
 
 def test_training_resumes_from_the_last_checkpoint(tmp_path):

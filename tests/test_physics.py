@@ -673,6 +673,25 @@ def test_a_new_number_of_pairs_reuses_the_compiled_labeller():
         caches.append((labeller._plan._cache_size(), labeller._rollouts[2]._cache_size()))
     assert caches[0] == caches[1] == (1, 1), caches
     np.testing.assert_array_equal(results[0], results[1])
+    # Pairs that do not line up are refused before any padding could clamp or drop them.
+    states = stack(scenes[:3])
+    with pytest.raises(ValueError, match="states: every leaf must have 4 rows"):
+        labeller.plan(states, jnp.asarray([BRICK_DIMS] * 4))
+    with pytest.raises(ValueError, match="masses: every leaf must have 3 rows"):
+        labeller.rollout_cells(KEY, states, jnp.asarray([BRICK_DIMS] * 3), jnp.ones(2), pair[:1], flat[:1])
+    with pytest.raises(ValueError, match="pair indices in 0..2"):
+        labeller.rollout_cells(KEY, states, jnp.asarray([BRICK_DIMS] * 3), jnp.ones(3), np.array([3]), flat[:1])
+    with pytest.raises(ValueError, match="at least one"):
+        labeller.plan(jax.tree.map(lambda leaf: leaf[:0], states), jnp.zeros((0, 3), jnp.int32))
+
+
+@pytest.mark.parametrize("chunk", [1, 2, 5, 64, 100, 8192])
+def test_chunk_buckets_hold_every_size_in_at_most_four_shapes(chunk):
+    shapes = {physics._bucket(size, chunk) for size in range(1, chunk + 1)}
+    assert len(shapes) <= 4 and chunk in shapes
+    for size in range(1, chunk + 1):
+        padded = physics._bucket(size, chunk)
+        assert size <= padded <= max(4 * size, chunk // 64), (size, padded)
 
 
 @pytest.mark.parametrize("field, value", [("noise_xy_std", -0.1), ("noise_yaw_std", float("nan")), ("noise_yaw_std", 90.0)])
