@@ -63,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--patience", type=int, default=5, help="epochs without a better validation IoU")
+    parser.add_argument("--augment", action="store_true", help="train-mask --augment: mirrored and transposed samples")
     parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128])
     parser.add_argument("--extra-inputs", nargs="*", default=["support", "slack", "resting"], metavar="NAME",
                         help="a second run with these input planes after the paper's 4 (none: no second run)")
@@ -147,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         code = cli.main(["train-mask", "--data", os.path.join(args.out, "train"), "--out", run, "--epochs",
                          str(args.epochs), "--batch-size", str(args.batch_size), "--lr", str(args.lr),
                          "--patience", str(args.patience), "--features", *map(str, args.features),
-                         "--seed", str(args.seed), *extra])
+                         "--seed", str(args.seed), *(["--augment"] if args.augment else []), *extra])
         summary["train_seconds" + suffix] = time.perf_counter() - start
         if code != 0:
             raise SystemExit(f"train-mask {' '.join(extra)} failed with status {code}")

@@ -208,7 +208,7 @@ def train_mask(args: argparse.Namespace) -> int:
                                               if args.extra_inputs else None)
     train_config = mask_model.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr,
                                           patience=args.patience, positive_weight=args.positive_weight,
-                                          seed=args.seed)
+                                          seed=args.seed, augment=args.augment)
     print(f"data={args.data}: {len(train_samples)} train / {len(validation_samples)} validation samples "
           f"(split by episode), grid {length}x{width}, H={model_config.height_limit}")
     model = mask_model.MaskModel(model_config)
@@ -281,6 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     train_mask_parser.add_argument("--extra-inputs", nargs="*", default=[], metavar="NAME",
                                    help="input planes after the paper's 4: names from palletjax.mask_model.EXTRA_INPUTS "
                                         "(support, slack, resting)")
+    train_mask_parser.add_argument("--augment", action="store_true",
+                                   help="train on random mirror images and transposes of the samples (exact symmetries)")
     train_mask_parser.add_argument("--validation-fraction", type=float, default=0.1,
                                    help="share of episodes held out (default 0.1)")
     train_mask_parser.add_argument("--height-limit", type=int, default=25,

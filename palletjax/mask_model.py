@@ -339,7 +339,10 @@ class TrainConfig:
     learning_rate: float = 1e-3
     patience: int = 5  # epochs without a better validation IoU before stopping
     positive_weight: float = 1.0  # weight of the stable class in the BCE
-    seed: int = 0  # parameter init and per-epoch shuffles
+    seed: int = 0  # parameter init, per-epoch shuffles and symmetries
+    # Each training sample mirrored in x and / or y, and transposed on a square pallet, at random
+    # (`mirror_samples`): the physics has these symmetries, so the labels map exactly.
+    augment: bool = False
 
     def __post_init__(self) -> None:
         for name, low in (("epochs", 1), ("batch_size", 1), ("patience", 1)):
@@ -370,6 +373,49 @@ def make_batch(data, indices: np.ndarray, valid: np.ndarray | None = None) -> Ba
         jnp.asarray(np.asarray(data.probability)[indices], jnp.float32),
         jnp.asarray(geometric),
     )
+
+
+def mirror_samples(heightmap: np.ndarray, box_dims: np.ndarray, probability: np.ndarray, geometric: np.ndarray,
+                   flip: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The samples under a symmetry of the pallet, host-side.
+
+    Args:
+      heightmap: (B, L, W) heights; box_dims: (B, 3) oriented dims; probability, geometric: (B, L, W)
+        per corner cell.
+      flip: (B, 3) bool: mirror along x, mirror along y, then transpose (swap x and y and the box's
+        l and w; square pallets only).
+    A box with its corner at x covers cells x..x+l-1; mirrored along x it covers L-x-l..L-x-1, so the
+    label of corner x' is the label of corner L-l-x' (corners past L-l stay infeasible).
+    Returns: the four arrays, transformed.
+    """
+    heightmap, box_dims = heightmap.copy(), box_dims.copy()
+    probability, geometric = probability.copy(), geometric.copy()
+    length, width = heightmap.shape[1:]
+    if np.any(flip[:, 2]) and length != width:
+        raise ValueError(f"flip: a transpose needs a square pallet, got {length} x {width}")
+    for i in np.nonzero(flip.any(axis=1))[0]:
+        for axis in (0, 1):
+            if not flip[i, axis]:
+                continue
+            last = heightmap.shape[1 + axis] - int(box_dims[i, axis])  # the last feasible corner
+            heightmap[i] = np.flip(heightmap[i], axis)
+            for plane in (probability, geometric):
+                moved = np.zeros_like(plane[i])
+                source = np.moveaxis(plane[i], axis, 0)
+                np.moveaxis(moved, axis, 0)[: last + 1] = source[last::-1] if last >= 0 else source[:0]
+                plane[i] = moved
+        if flip[i, 2]:
+            heightmap[i], probability[i], geometric[i] = heightmap[i].T, probability[i].T, geometric[i].T
+            box_dims[i, :2] = box_dims[i, 1::-1]
+    return heightmap, box_dims, probability, geometric
+
+
+def _augmented(batch: Batch, rng: np.random.Generator) -> Batch:
+    """`batch` with each sample under a random symmetry (`mirror_samples`)."""
+    arrays = [np.asarray(leaf) for leaf in batch]
+    flip = rng.random((len(arrays[0]), 3)) < 0.5
+    flip[:, 2] &= arrays[0].shape[1] == arrays[0].shape[2]
+    return Batch(*(jnp.asarray(a) for a in mirror_samples(*arrays, flip)))
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
@@ -501,11 +547,14 @@ def train(
         if stopped:
             break
         order = epoch_order(config.seed, epoch, count, config.batch_size)
+        symmetries = np.random.default_rng((config.seed, epoch, 1))  # per epoch: a resume repeats them
         losses = []
         started = time.perf_counter()
         bar = tqdm(order, desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch", disable=not progress, leave=False)
         for indices in bar:
-            params, opt_state, loss = train_step(params, opt_state, make_batch(train_data, indices))
+            batch = make_batch(train_data, indices)
+            batch = _augmented(batch, symmetries) if config.augment else batch
+            params, opt_state, loss = train_step(params, opt_state, batch)
             losses.append(loss)
             step += 1
         train_loss = float(np.mean(np.asarray(jax.device_get(losses))))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import itertools
 import json
 import os
 
@@ -153,6 +154,40 @@ def test_predict_and_buffer_mask_trace_once_and_are_deterministic():
         buffer_mask(params, timestep.observation, 0.7)  # a traced threshold: no retrace
 
 
+@pytest.mark.parametrize("grid", [(8, 8), (8, 7)])
+def test_mirrored_samples_carry_the_labels_of_the_mirrored_scene(grid):
+    # The analytic rules are exactly symmetric, as the physics is: a sample's labels moved by
+    # `mirror_samples` must equal the rules evaluated on the moved scene, for all 8 symmetries.
+    config = EnvConfig(pallet_length=grid[0], pallet_width=grid[1], height_limit=8, box_sizes=((3, 2, 2),),
+                       box_counts=(1,))
+    rules = jax.jit(lambda h, d: (lambda f: (geometry.support_rule(f, d), f.com_inside & f.geometric, f.geometric))(
+        geometry.placement_features(h, d, config)))
+    rng = np.random.default_rng(grid[1])
+    for flip in itertools.product((False, True), repeat=3):
+        if flip[2] and grid[0] != grid[1]:
+            with pytest.raises(ValueError, match="square pallet"):
+                mask_model.mirror_samples(np.zeros((1, *grid)), np.ones((1, 3)), np.zeros((1, *grid)),
+                                          np.zeros((1, *grid), bool), np.array([flip]))
+            continue
+        heightmap = np.zeros(grid, np.int32)
+        for _ in range(3):  # flat blocks: cells that pass, fail and overhang the rules
+            x, y = rng.integers(0, grid[0] - 2), rng.integers(0, grid[1] - 2)
+            heightmap[x : x + rng.integers(2, 4), y : y + rng.integers(2, 4)] = rng.integers(1, 4)
+        dims = np.array([3, 2, 2], np.int32)[rng.permutation(3)]
+        support, com, geometric = map(np.asarray, rules(jnp.asarray(heightmap), jnp.asarray(dims)))
+        assert support.any() and not support[geometric].all() and com[geometric].any()
+        moved_h, moved_d, moved_support, moved_geometric = mask_model.mirror_samples(
+            heightmap[None], dims[None], support[None].astype(np.float32), geometric[None], np.array([flip]))
+        _, _, moved_com, _ = mask_model.mirror_samples(heightmap[None], dims[None], com[None].astype(np.float32),
+                                                       geometric[None], np.array([flip]))
+        expected = [np.asarray(x) for x in rules(jnp.asarray(moved_h[0]), jnp.asarray(moved_d[0]))]
+        np.testing.assert_array_equal(moved_support[0], expected[0], err_msg=f"support rule under {flip}")
+        np.testing.assert_array_equal(moved_com[0], expected[1], err_msg=f"CoM rule under {flip}")
+        np.testing.assert_array_equal(moved_geometric[0], expected[2], err_msg=f"geometric mask under {flip}")
+        if any(flip):
+            assert not np.array_equal(moved_h[0], heightmap) or not np.array_equal(moved_d[0], dims)
+
+
 # -- loss and metrics ------------------------------------------------------------------------------
 
 
@@ -289,9 +324,10 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert main([*argv[:4], str(tmp_path / "other"), "--extra-inputs", "height"]) == 2
     assert "extra_inputs must be distinct names from ['resting', 'slack', 'support']" in capsys.readouterr().err
     extra_run = str(tmp_path / "run_extra")
-    assert main([*argv[:4], extra_run, *argv[5:], "--extra-inputs", "support", "slack"]) == 0
+    assert main([*argv[:4], extra_run, *argv[5:], "--extra-inputs", "support", "slack", "--augment"]) == 0
     saved = json.load(open(os.path.join(extra_run, "metrics.json")))["model"]
     assert saved["extra_inputs"] == ["support", "slack"] and saved["max_footprint"] == 3
+    assert json.load(open(os.path.join(extra_run, "metrics.json")))["train"]["augment"] is True
 
     # The measurement script runs on the result: every mask against both label kinds, JSON out.
     spec = importlib.util.spec_from_file_location(
