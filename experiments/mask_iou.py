@@ -150,9 +150,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise SystemExit(f"--exclude-seen {folder}: not a dataset (no {dataset.INDEX_NAME})")
             other = dataset.Dataset(folder).load()
             seen.update(dataset.model_input_keys(other) if other is not None else ())
-        keep = np.asarray([key not in seen for key in dataset.model_input_keys(samples)], bool)
-        excluded = int((~keep).sum())
-        samples = samples.take(np.nonzero(keep)[0])
+        samples, excluded = dataset.without_inputs(samples, seen)
         if len(samples) == 0:
             raise SystemExit(f"every sample of {args.data} is in {args.exclude_seen}")
     if args.max_samples is not None and len(samples) > args.max_samples:

@@ -33,13 +33,12 @@ import sys
 import time
 
 import jax
-import numpy as np
 
 from palletjax import cli, dataset
 from palletjax.env import Palletization
 from palletjax.heuristics import make_planner
 from palletjax.io import atomic_write_json
-from palletjax.mask_model import MaskModelConfig
+from palletjax.mask_model import MaskModelConfig, TrainConfig
 from palletjax.physics import Labeller, PhysicsConfig, default_tiers
 from palletjax.types import EnvConfig
 
@@ -75,14 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.eval_draws < 1 or args.train_draws < 1 or args.train_states < 1 or args.eval_states < 1:
         raise SystemExit("--train-states, --eval-states, --train-draws and --eval-draws must be >= 1")
-    for name, low in (("epochs", 1), ("batch_size", 1), ("patience", 1)):  # before any labelling is spent
-        if getattr(args, name) < low:
-            raise SystemExit(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
-    if not args.lr > 0:
-        raise SystemExit(f"--lr must be > 0, got {args.lr}")
     try:
         orientations = cli._parse_orientations(args.orientations)
+        # The training options, checked before any labelling is spent.
         MaskModelConfig(features=tuple(args.features), extra_inputs=tuple(args.extra_inputs))
+        TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr, patience=args.patience)
     except ValueError as error:
         raise SystemExit(str(error)) from None
 
@@ -114,9 +110,7 @@ def main(argv: list[str] | None = None) -> int:
             seconds = time.perf_counter() - start
             dropped = 0
             if split == "eval":  # held out: no (heightmap, box) the network was trained on (the empty pallet...)
-                keep = np.asarray([key not in train_inputs for key in dataset.model_input_keys(samples)], bool)
-                dropped = int((~keep).sum())
-                samples = samples.take(np.nonzero(keep)[0])
+                samples, dropped = dataset.without_inputs(samples, train_inputs)
             else:
                 train_inputs.update(dataset.model_input_keys(samples))
             meta = {"policy": policy, "mask": "support", "stability": "support", "seed": seed, "states": states,

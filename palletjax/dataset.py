@@ -175,6 +175,12 @@ def model_input_keys(samples: Samples) -> np.ndarray:
                        for i in range(len(samples))], dtype=object)
 
 
+def without_inputs(samples: Samples, seen: set) -> tuple[Samples, int]:
+    """(the samples whose `model_input_keys` are not in `seen`, how many were dropped)."""
+    keep = np.asarray([key not in seen for key in model_input_keys(samples)], bool)
+    return samples.take(np.nonzero(keep)[0]), int((~keep).sum())
+
+
 def first_occurrences(hashes: np.ndarray, exclude: Iterable[str] = ()) -> np.ndarray:
     """(M,) bool: the first sample of each hash, and none whose hash is in `exclude`."""
     seen = set(exclude)

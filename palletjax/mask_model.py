@@ -362,15 +362,22 @@ class Batch(NamedTuple):
     geometric: jax.Array  # (B, L, W) bool; all False for padding samples
 
 
-def make_batch(data, indices: np.ndarray, valid: np.ndarray | None = None) -> Batch:
-    """Gather rows of any object with heightmap, box_dims, probability, geometric (e.g. dataset.Samples)."""
-    geometric = np.asarray(data.geometric)[indices]
+def make_batch(data, indices: np.ndarray, valid: np.ndarray | None = None,
+               symmetries: np.random.Generator | None = None) -> Batch:
+    """Gather rows of any object with heightmap, box_dims, probability, geometric (e.g. dataset.Samples);
+    with `symmetries`, each row under a random symmetry of the pallet (`mirror_samples`)."""
+    heightmap, box_dims, probability, geometric = (
+        np.asarray(getattr(data, name))[indices] for name in ("heightmap", "box_dims", "probability", "geometric"))
     if valid is not None:
         geometric = geometric & valid[:, None, None]
+    if symmetries is not None:
+        flip = symmetries.random((len(indices), 3)) < 0.5
+        flip[:, 2] &= heightmap.shape[1] == heightmap.shape[2]  # a transpose needs a square pallet
+        heightmap, box_dims, probability, geometric = mirror_samples(heightmap, box_dims, probability, geometric, flip)
     return Batch(
-        jnp.asarray(np.asarray(data.heightmap)[indices], jnp.int32),
-        jnp.asarray(np.asarray(data.box_dims)[indices], jnp.int32),
-        jnp.asarray(np.asarray(data.probability)[indices], jnp.float32),
+        jnp.asarray(heightmap, jnp.int32),
+        jnp.asarray(box_dims, jnp.int32),
+        jnp.asarray(probability, jnp.float32),
         jnp.asarray(geometric),
     )
 
@@ -408,14 +415,6 @@ def mirror_samples(heightmap: np.ndarray, box_dims: np.ndarray, probability: np.
             heightmap[i], probability[i], geometric[i] = heightmap[i].T, probability[i].T, geometric[i].T
             box_dims[i, :2] = box_dims[i, 1::-1]
     return heightmap, box_dims, probability, geometric
-
-
-def _augmented(batch: Batch, rng: np.random.Generator) -> Batch:
-    """`batch` with each sample under a random symmetry (`mirror_samples`)."""
-    arrays = [np.asarray(leaf) for leaf in batch]
-    flip = rng.random((len(arrays[0]), 3)) < 0.5
-    flip[:, 2] &= arrays[0].shape[1] == arrays[0].shape[2]
-    return Batch(*(jnp.asarray(a) for a in mirror_samples(*arrays, flip)))
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
@@ -552,8 +551,7 @@ def train(
         started = time.perf_counter()
         bar = tqdm(order, desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch", disable=not progress, leave=False)
         for indices in bar:
-            batch = make_batch(train_data, indices)
-            batch = _augmented(batch, symmetries) if config.augment else batch
+            batch = make_batch(train_data, indices, symmetries=symmetries if config.augment else None)
             params, opt_state, loss = train_step(params, opt_state, batch)
             losses.append(loss)
             step += 1

@@ -749,14 +749,8 @@ class Labeller:
         stable = np.zeros((len(pair), self.config.num_draws), bool)
         sizes = self.config.scene_sizes
         if len(sizes) > 1 and len(pair):
-            chunk = self.config.max_rollouts_per_call
-            needed = []
-            for begin in range(0, len(pair), chunk):  # chunks of `_bucket` shapes: at most 4 compilations
-                size = min(chunk, len(pair) - begin)
-                pair_padded, cell_padded = np.zeros((2, _bucket(size, chunk)), np.int32)
-                pair_padded[:size], cell_padded[:size] = pair[begin : begin + size], cell[begin : begin + size]
-                out = self._free_needed(states, dims, jnp.asarray(pair_padded), jnp.asarray(cell_padded))
-                needed.append(np.asarray(out)[:size])
+            needed = [np.asarray(self._free_needed(states, dims, jnp.asarray(p), jnp.asarray(c)))[:size]
+                      for size, p, c in _chunks(pair, cell, self.config.max_rollouts_per_call)]
             tier = np.searchsorted(np.asarray(sizes), np.minimum(np.concatenate(needed), sizes[-1]))
         else:
             tier = np.zeros(len(pair), np.int64)
@@ -768,18 +762,9 @@ class Labeller:
 
     def _rollout_chunks(self, free_bodies, key, states, dims, masses, params, pair, cell) -> np.ndarray:
         """Cells through the scene of `free_bodies` free boxes, in chunks sharded over the devices."""
-        num_cells = len(pair)
-        num_devices = self.mesh.size
         chunk = max(1, self.config.max_rollouts_per_call // self.config.num_draws)
         results = [np.zeros((0, self.config.num_draws), bool)]
-        for begin in range(0, num_cells, chunk):
-            size = min(chunk, num_cells - begin)
-            padded = _bucket(size, chunk)  # few distinct shapes: few compilations
-            padded = -(-padded // num_devices) * num_devices  # an even split over the devices
-            pair_chunk = np.zeros(padded, np.int32)
-            cell_chunk = np.zeros(padded, np.int32)
-            pair_chunk[:size] = pair[begin : begin + size]
-            cell_chunk[:size] = cell[begin : begin + size]
+        for size, pair_chunk, cell_chunk in _chunks(pair, cell, chunk, multiple=self.mesh.size):
             stable = self._rollouts[free_bodies](
                 key, states, dims, masses,
                 self._put(pair_chunk, self._cells_sharding), self._put(cell_chunk, self._cells_sharding),
@@ -821,6 +806,18 @@ def _bucket(size: int, chunk: int) -> int:
             break
         padded //= 4
     return padded
+
+
+def _chunks(pair: np.ndarray, cell: np.ndarray, chunk: int, multiple: int = 1):
+    """Yield (size, pair chunk, cell chunk): consecutive pieces of at most `chunk` entries, each padded
+    with zeros to its `_bucket` shape rounded up to a multiple of `multiple` (an even split over the
+    devices); the first `size` entries are real."""
+    for begin in range(0, len(pair), chunk):
+        size = min(chunk, len(pair) - begin)
+        padded = -(-_bucket(size, chunk) // multiple) * multiple
+        pair_chunk, cell_chunk = np.zeros((2, padded), np.int32)
+        pair_chunk[:size], cell_chunk[:size] = pair[begin : begin + size], cell[begin : begin + size]
+        yield size, pair_chunk, cell_chunk
 
 
 def _check_pairs(states: EnvState, dims, masses=None) -> int:
