@@ -7,10 +7,14 @@
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh labeling50    # issue 3: the same at 50 boxes placed
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh agreement     # issue 3: agreement, ~6 min
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh mask-train    # issue 4: the mask's training data, ~9 min
-#   source .whl/prelude && bash benchmarks/gpu_suite.sh mask-eval     # issue 4: its held-out data, ~9 min
-#       then, on any machine, with both folders side by side in one OUT, train and score (held-out
-#       samples seen in training are dropped there too):
-#       python experiments/mask_pipeline.py --out OUT --collect
+#       rounds of 25 states per policy until 400 s have passed, into OUT/mask_train.tar (a shard per
+#       round and policy: more files than a device call brings back)
+#   source .whl/prelude && bash benchmarks/gpu_suite.sh mask-eval     # issue 4: held-out data, then train and score
+#       expects that tar carried in at .carry/mask_train.tar (git-ignored: add `.carry/` to
+#       .git/info/exclude and carry [".whl", ".carry"]); writes OUT/mask_pipeline.tar (both data
+#       folders, scores, pictures, training metrics; no checkpoints). The steps apart, on any
+#       machine, with both folders side by side in one OUT (held-out samples seen in training are
+#       dropped there too): python experiments/mask_pipeline.py --out OUT --collect
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh scaling       # issue 5: 1 GPU or all visible
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh env           # issue 2 and 4: env + U-Net, ~4 min
 set -uo pipefail
@@ -30,11 +34,17 @@ for part in "$@"; do
         --draws 16 --variant free4:max_free=4,free_tiers=1+2 \
         --out "$out/physics_agreement_$card.json" 2>&1 | quiet | tail -24 ;;
     mask-train)
-      timeout 560 python3 experiments/mask_pipeline.py --out "$out/mask_pipeline" --collect train --skip-train \
-        --train-states 24 --train-draws 1 2>&1 | quiet | tail -6 ;;
-    mask-eval)  # held out against the train split already in $out/mask_pipeline, if there
-      timeout 560 python3 experiments/mask_pipeline.py --out "$out/mask_pipeline" --collect eval --skip-train \
-        --eval-states 4 --eval-draws 16 2>&1 | quiet | tail -6 ;;
+      work=/tmp/mask_pipeline && rm -rf "$work"
+      timeout 560 python3 experiments/mask_pipeline.py --out "$work" --collect train --skip-train \
+        --train-states 1000 --round-states 25 --deadline 400 --train-draws 1 2>&1 | quiet | tail -8
+      tar -C "$work" -cf "$out/mask_train.tar" . && ls -la "$out" ;;
+    mask-eval)  # held out against the carried train split; then both networks trained and scored here
+      work=/tmp/mask_pipeline && rm -rf "$work" && mkdir -p "$work" && tar -C "$work" -xf .carry/mask_train.tar \
+        || { echo "mask-eval needs .carry/mask_train.tar (from mask-train)" >&2; exit 2; }
+      timeout 560 python3 experiments/mask_pipeline.py --out "$work" --collect eval --eval-states 200 \
+        --round-states 3 --deadline 190 --eval-draws 16 --epochs 150 --patience 25 --batch-size 64 --augment \
+        2>&1 | quiet | tail -30
+      tar -C "$work" --exclude='checkpoints' -cf "$out/mask_pipeline.tar" . && ls -la "$out" ;;
     scaling)
       timeout 560 python3 benchmarks/scaling.py --out "$out/scaling_$card.json" 2>&1 | quiet | tail -12 ;;
     env)

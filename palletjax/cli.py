@@ -76,7 +76,8 @@ def evaluate(args: argparse.Namespace) -> int:
             **summary,
             "per_episode": {"utilisation": utilisation, "boxes_placed": placed},
             "planner": args.planner, "mask": args.mask, "stability": args.stability,
-            "episodes": args.episodes, "seed": args.seed, "config": dataclasses.asdict(config),
+            "episodes": args.episodes, "seed": args.seed, "batch": args.batch, "config": dataclasses.asdict(config),
+            "params": {name: float(value) for name, value in dataclasses.asdict(env.params).items()},
             "device": jax.devices()[0].device_kind, "seconds": elapsed,
         })
         print(f"  report written to {args.json}")

@@ -416,8 +416,8 @@ class Dataset:
 
 @functools.lru_cache(maxsize=8)
 def _visitor(env: Palletization, policy: Planner):
-    """The compiled visited-states rollout of (env, policy), kept so repeated collections (one per
-    outer-loop iteration, say) compile it once."""
+    """The compiled visited-states rollout of (env, policy), kept so repeated collections with the
+    same env and planner objects (rounds, or one per outer-loop iteration) compile it once."""
     return make_visited_states(env, policy)
 
 

@@ -224,9 +224,13 @@ class Palletization:
         """Apply an action without observing: -> (next state, reward (), placed_ok ()).
 
         `done` in the returned state covers a failed action and all boxes placed; the
-        no-placement-left rule needs masks and is applied by `step`.
+        no-placement-left rule needs masks and is applied by `step`. Called eagerly (outside jit and
+        vmap), an action that is not an index in 0..num_actions-1 raises ValueError; traced, it
+        ends the episode with reward 0.
         """
         config = self.config
+        if not isinstance(action, jax.core.Tracer):  # eager call: a bad index is an error, not a failed step
+            validate_action(action, config)
         action = jnp.asarray(action, jnp.int32)
         in_range = (action >= 0) & (action < config.num_actions)
         slot, orientation, x, y = decode_action(jnp.clip(action, 0, config.num_actions - 1), config)

@@ -607,8 +607,7 @@ def plan_cells(state: EnvState, dims: jax.Array, env_config: EnvConfig, config: 
     )
 
 
-def _cell_rollouts(
-    key: jax.Array,
+def _cell_scenes(
     states: EnvState,
     dims: jax.Array,
     masses: jax.Array,
@@ -616,9 +615,12 @@ def _cell_rollouts(
     cell: jax.Array,
     env_config: EnvConfig,
     config: PhysicsConfig,
-    params: PhysicsParams,
-) -> jax.Array:
-    """(M,) pairs and flat cells -> (M, K) bool stable, one rollout per (cell, draw)."""
+) -> Scene:
+    """(M,) pairs and flat cells -> their noise-free scenes, a Scene of (M, F or S, ...) leaves.
+
+    Which boxes are free or static does not depend on the draw, so it is selected once per cell; the
+    rollouts then shift and turn only the new box (free slot 0) per draw, exactly as local_scene would.
+    """
 
     def one(pair_index, cell_index):
         state = jax.tree.map(lambda leaf: leaf[pair_index], states)
@@ -626,10 +628,21 @@ def _cell_rollouts(
         x, y = cell_index // env_config.pallet_width, cell_index % env_config.pallet_width
         resting = geometry.resting_height(state.heightmap, box, env_config)[x, y]
         corner = jnp.stack([x, y, resting])
+        return local_scene(state, corner, box, masses[pair_index], Noise(0.0, 0.0, 0.0), env_config, config)
+
+    return jax.vmap(one)(pair, cell)
+
+
+def _scene_rollouts(
+    key: jax.Array, scenes: Scene, pair: jax.Array, cell: jax.Array, config: PhysicsConfig, params: PhysicsParams
+) -> jax.Array:
+    """(M,) noise-free scenes of (pair, flat cell) -> (M, K) bool stable, one rollout per draw.
+
+    Its shapes hold no pair count: one compilation per scene size and chunk shape serves every batch.
+    """
+
+    def one(nominal: Scene, pair_index, cell_index):
         noise = cell_noise(key, pair_index, cell_index, config.num_draws, params)
-        # Which boxes are free or static does not depend on the draw: select once per cell, then
-        # shift and turn only the new box (free slot 0) per draw, exactly as local_scene would.
-        nominal = local_scene(state, corner, box, masses[pair_index], Noise(0.0, 0.0, 0.0), env_config, config)
 
         def draw(dx, dy, yaw):
             scene = nominal.replace(
@@ -640,7 +653,7 @@ def _cell_rollouts(
 
         return jax.vmap(draw)(noise.dx, noise.dy, noise.yaw)
 
-    return jax.vmap(one)(pair, cell)
+    return jax.vmap(one)(scenes, pair, cell)
 
 
 def _free_needed(state: EnvState, dims: jax.Array, cell: jax.Array, env_config: EnvConfig, config: PhysicsConfig):
@@ -659,8 +672,9 @@ class Labels(NamedTuple):
 
 
 class Labeller:
-    """Labels every cell of many (state, oriented box) pairs: the rollouts compile once per scene size,
-    chunk shape (`_bucket`: at most 4) and pair-count bucket (a power of two).
+    """Labels every cell of many (state, oriented box) pairs: the MJX rollouts compile once per scene
+    size and chunk shape (`_bucket`: at most 4), whatever the number of pairs; the cheap plan and scene
+    selection compile once per pair-count bucket (a power of two) too.
 
     Rollouts are sharded over `devices` (default: every visible device, on every host after
     `jax.distributed.initialize()`): each batch of cells is split evenly along a one-axis `Mesh`, the
@@ -686,16 +700,15 @@ class Labeller:
         self._cells_sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec("cells"))
         self._replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
         self._plan = jax.jit(jax.vmap(lambda s, d: plan_cells(s, d, env_config, config)))
-        # One compiled rollout per scene size; PhysicsParams is an argument, not a constant, so new
-        # noise scales reuse them. Each cell goes to the smallest scene that holds its free carriers.
-        self._rollouts = {
-            size: jax.jit(
-                functools.partial(
-                    _cell_rollouts, env_config=env_config, config=dataclasses.replace(config, max_free=size, free_tiers=())
-                )
-            )
-            for size in config.scene_sizes
+        # Per scene size, the scene selection (cheap to compile; its shapes hold the pair count) and the
+        # MJX rollouts (expensive to compile; their shapes hold only the chunk). PhysicsParams is an
+        # argument, not a constant, so new noise scales reuse them. Each cell goes to the smallest
+        # scene that holds its free carriers.
+        sized = {size: dataclasses.replace(config, max_free=size, free_tiers=()) for size in config.scene_sizes}
+        self._scenes = {
+            size: jax.jit(functools.partial(_cell_scenes, env_config=env_config, config=sized[size])) for size in sized
         }
+        self._rollouts = {size: jax.jit(functools.partial(_scene_rollouts, config=sized[size])) for size in sized}
         self._free_needed = jax.jit(
             lambda states, dims, pair, cell: jax.vmap(
                 lambda p, c: _free_needed(jax.tree.map(lambda leaf: leaf[p], states), dims[p], c, env_config, config)
@@ -765,11 +778,10 @@ class Labeller:
         chunk = max(1, self.config.max_rollouts_per_call // self.config.num_draws)
         results = [np.zeros((0, self.config.num_draws), bool)]
         for size, pair_chunk, cell_chunk in _chunks(pair, cell, chunk, multiple=self.mesh.size):
-            stable = self._rollouts[free_bodies](
-                key, states, dims, masses,
-                self._put(pair_chunk, self._cells_sharding), self._put(cell_chunk, self._cells_sharding),
-                params=params,
-            )
+            pair_chunk = self._put(pair_chunk, self._cells_sharding)
+            cell_chunk = self._put(cell_chunk, self._cells_sharding)
+            scenes = self._scenes[free_bodies](states, dims, masses, pair_chunk, cell_chunk)
+            stable = self._rollouts[free_bodies](key, scenes, pair_chunk, cell_chunk, params=params)
             results.append(_gather(stable)[:size])
         return np.concatenate(results)
 

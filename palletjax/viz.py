@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
+import io
 
 import numpy as np
 
+from palletjax.io import atomic_write_bytes
 from palletjax.types import EnvConfig, EnvState
 
 
@@ -59,10 +59,7 @@ def render_pallet(state: EnvState, config: EnvConfig, path: str, title: str = ""
         for i, size in enumerate(config.box_sizes)
     ]
     axes.legend(handles=legend, loc="upper left", fontsize=8)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(suffix=".png", dir=directory)
-    os.close(handle)
-    figure.savefig(temporary, dpi=120, bbox_inches="tight")
+    image = io.BytesIO()
+    figure.savefig(image, format="png", dpi=120, bbox_inches="tight")
     plt.close(figure)
-    os.replace(temporary, path)
+    atomic_write_bytes(path, image.getvalue())

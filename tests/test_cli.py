@@ -37,8 +37,10 @@ def test_evaluate_writes_a_report_and_a_picture(tmp_path, capsys):
     assert report["planner"] == "dbl" and report["episodes"] == 2 and report["seed"] == 3
     assert report["config"]["box_counts"] == [2, 2, 2, 2, 2]
     assert report["config"]["pallet_length"] == 12
+    assert report["batch"] == 2 and report["params"] == {"box_mass_min": 1.0, "box_mass_max": 10.0}
     assert picture_path.read_bytes()[:8] == PNG_SIGNATURE
     assert picture_path.stat().st_size > 1000
+    assert picture_path.stat().st_mode & 0o777 == report_path.stat().st_mode & 0o777  # not mkstemp's 0600
     output = capsys.readouterr().out
     assert "utilisation" in output and str(report_path) in output
 

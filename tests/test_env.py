@@ -201,6 +201,19 @@ def test_infeasible_action_ends_the_episode_with_reward_zero(bad_action):
     assert bool(control.placed_ok) and not bool(control.done)
 
 
+def test_eager_step_refuses_an_action_out_of_range():
+    state = tiny_state()
+    for bad in (-1, TINY_CONFIG.num_actions, jnp.int32(TINY_CONFIG.num_actions)):
+        with pytest.raises(ValueError, match=rf"action must be in 0\.\.{TINY_CONFIG.num_actions - 1} \(N=1 x 6 x 6 x 5\)"):
+            TINY_ENV.step(state, bad)
+    with pytest.raises(ValueError, match="action must be an integer scalar"):
+        TINY_ENV.step(state, 1.5)
+    # In range, the eager step is the jitted one.
+    eager, _ = TINY_ENV.step(state, action(TINY_CONFIG, 0, 0, 0, 0))
+    jitted, _ = _tiny_step(state, action(TINY_CONFIG, 0, 0, 0, 0))
+    np.testing.assert_array_equal(eager.heightmap, jitted.heightmap)
+
+
 def test_action_over_the_height_limit_ends_the_episode():
     before = with_heightmap(tiny_state(), np.full((6, 5), 9))  # 9 + 1 = 10 fits; 9 + 2 does not
     after, timestep = _tiny_step(before, action(TINY_CONFIG, 0, 1, 0, 0))  # orientation 1: 3x1x2

@@ -655,7 +655,8 @@ def test_scene_tiers_label_as_one_scene_size_does():
 
 def test_a_new_number_of_pairs_reuses_the_compiled_labeller():
     """Pair counts are padded to a power of two: 3 and then 4 pairs share one compilation of the plan
-    and the rollouts, and a (pair, cell) gets the same draws and verdict in either batch."""
+    and the rollouts, and a (pair, cell) gets the same draws and verdict in either batch. 5 pairs (the
+    next bucket) recompile only the cheap plan and scene selection: the MJX rollouts hold no pair count."""
     scenes = [build((CUBE, 5, 5, TOWER_MASS)), build((CUBE, 0, 0, TOWER_MASS)), build((CUBE, 9, 3, TOWER_MASS)),
               build((CUBE, 2, 9, TOWER_MASS))]
     config = PhysicsConfig(max_free=2, max_static=1, settle_time=0.3, num_draws=1, skip_floor=False,
@@ -664,15 +665,17 @@ def test_a_new_number_of_pairs_reuses_the_compiled_labeller():
     pair = np.array([0, 1, 2, 2], np.int32)
     flat = np.array([6 * 16 + 6, 3 * 16 + 3, 8 * 16 + 2, 0], np.int32)  # on the towers' edges, the floor
     results, caches = [], []
-    for count in (3, 4):
-        states = stack(scenes[:count])
+    for count in (3, 4, 5):
+        states = stack((scenes * 2)[:count])
         dims, masses = jnp.asarray([BRICK_DIMS] * count), jnp.full(count, BRICK_MASS)
         plan = labeller.plan(states, dims)
         assert plan.simulate.shape == (count, ENV.pallet_length, ENV.pallet_width)
         results.append(labeller.rollout_cells(KEY, states, dims, masses, pair, flat))
-        caches.append((labeller._plan._cache_size(), labeller._rollouts[2]._cache_size()))
-    assert caches[0] == caches[1] == (1, 1), caches
+        caches.append((labeller._plan._cache_size(), labeller._scenes[2]._cache_size(),
+                       labeller._rollouts[2]._cache_size()))
+    assert caches == [(1, 1, 1), (1, 1, 1), (2, 2, 1)], caches
     np.testing.assert_array_equal(results[0], results[1])
+    np.testing.assert_array_equal(results[0], results[2])
     # Pairs that do not line up are refused before any padding could clamp or drop them.
     states = stack(scenes[:3])
     with pytest.raises(ValueError, match="states: every leaf must have 4 rows"):
