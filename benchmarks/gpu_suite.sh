@@ -42,9 +42,10 @@ for part in "$@"; do
       work=/tmp/mask_pipeline && rm -rf "$work" && mkdir -p "$work" && tar -C "$work" -xf .carry/mask_train.tar \
         || { echo "mask-eval needs .carry/mask_train.tar (from mask-train)" >&2; exit 2; }
       timeout 560 python3 experiments/mask_pipeline.py --out "$work" --collect eval --eval-states 200 \
-        --round-states 3 --deadline 190 --eval-draws 16 --epochs 150 --patience 25 --batch-size 64 --augment \
-        2>&1 | quiet | tail -30
-      tar -C "$work" --exclude='checkpoints' -cf "$out/mask_pipeline.tar" . && ls -la "$out" ;;
+        --round-states 3 --deadline 150 --eval-draws 16 --epochs 30 --patience 6 --batch-size 64 --augment \
+        2>&1 | quiet | grep -v "epoch [0-9]*/" | tail -30
+      # orbax keeps each checkpoint in a folder named by its step: left out (a call brings back 16 MiB a file)
+      tar -C "$work" --exclude='[0-9]*' -cf "$out/mask_pipeline.tar" . && ls -la "$out" ;;
     scaling)
       timeout 560 python3 benchmarks/scaling.py --out "$out/scaling_$card.json" 2>&1 | quiet | tail -12 ;;
     env)

@@ -123,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
                     and time.perf_counter() - begun > args.deadline:
                 print(f"{split}: deadline of {args.deadline:.0f} s passed, stopping after {round_index} rounds")
                 summary.setdefault("stopped_at_deadline", {})[split] = round_index
+                atomic_write_json(summary_path, summary)
                 break
             seed = seed_base + index + len(POLICIES) * round_index  # rounds: other episodes
             if split == "train" and seed >= args.seed + EVAL_SEED_OFFSET:  # checked before round 1 ends
