@@ -45,7 +45,7 @@ for part in "$@"; do
         --round-states 3 --deadline 150 --eval-draws 16 --epochs 30 --patience 6 --batch-size 64 --augment \
         2>&1 | quiet | grep -v "epoch [0-9]*/" | tail -30
       # orbax keeps each checkpoint in a folder named by its step: left out (a call brings back 16 MiB a file)
-      tar -C "$work" --exclude='[0-9]*' -cf "$out/mask_pipeline.tar" . && ls -la "$out" ;;
+      tar -C "$work" --anchored --exclude='./run*/[0-9]*' -cf "$out/mask_pipeline.tar" . && ls -la "$out" ;;
     scaling)
       timeout 560 python3 benchmarks/scaling.py --out "$out/scaling_$card.json" 2>&1 | quiet | tail -12 ;;
     env)

@@ -118,16 +118,18 @@ def main(argv: list[str] | None = None) -> int:
         store = dataset.Dataset(os.path.join(args.out, split))
         per_round = args.round_states or states
         rounds = [(r, min(per_round, states - r * per_round)) for r in range(-(-states // per_round))]
+        if split == "train" and len(POLICIES) * len(rounds) > EVAL_SEED_OFFSET:
+            raise SystemExit(f"--train-states / --round-states: {len(rounds)} rounds of {len(POLICIES)} policies "
+                             f"would reach the held-out seeds (at most {EVAL_SEED_OFFSET // len(POLICIES)} rounds)")
         for (round_index, round_states), (index, policy) in itertools.product(rounds, enumerate(POLICIES)):
-            if index == 0 and round_index > 0 and args.deadline is not None \
+            # No new round after the deadline; the run's very first round always goes.
+            if index == 0 and summary["collections"] and args.deadline is not None \
                     and time.perf_counter() - begun > args.deadline:
                 print(f"{split}: deadline of {args.deadline:.0f} s passed, stopping after {round_index} rounds")
                 summary.setdefault("stopped_at_deadline", {})[split] = round_index
                 atomic_write_json(summary_path, summary)
                 break
             seed = seed_base + index + len(POLICIES) * round_index  # rounds: other episodes
-            if split == "train" and seed >= args.seed + EVAL_SEED_OFFSET:  # checked before round 1 ends
-                raise SystemExit("--train-states / --round-states: too many rounds, train seeds would reach the held-out ones")
             start = time.perf_counter()
             samples = dataset.collect(jax.random.key(seed), env, planners[policy], round_states,
                                       labeller, source=policy, seed=seed, orientations=orientations)

@@ -2,7 +2,7 @@
 
 The `Palletization` object holds only static configuration and the injected stability judge; every
 episode fact lives in `EnvState`. An infeasible or unstable action is a flag (reward 0, episode over),
-never an exception under jit.
+never an exception under jit; only a concrete action index out of range (an eager call's) raises.
 """
 
 from __future__ import annotations
@@ -224,9 +224,9 @@ class Palletization:
         """Apply an action without observing: -> (next state, reward (), placed_ok ()).
 
         `done` in the returned state covers a failed action and all boxes placed; the
-        no-placement-left rule needs masks and is applied by `step`. Called eagerly (outside jit and
-        vmap), an action that is not an index in 0..num_actions-1 raises ValueError; traced, it
-        ends the episode with reward 0.
+        no-placement-left rule needs masks and is applied by `step`. A concrete action (an eager call,
+        or a constant closed over inside jit) that is not an index in 0..num_actions-1 raises
+        ValueError; a traced one ends the episode with reward 0.
         """
         config = self.config
         if not isinstance(action, jax.core.Tracer):  # eager call: a bad index is an error, not a failed step

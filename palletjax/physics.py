@@ -705,8 +705,12 @@ class Labeller:
         # argument, not a constant, so new noise scales reuse them. Each cell goes to the smallest
         # scene that holds its free carriers.
         sized = {size: dataclasses.replace(config, max_free=size, free_tiers=()) for size in config.scene_sizes}
+        # Scenes come out split over the devices like the cells they belong to (left to the compiler,
+        # some leaves came back replicated), so the rollouts always see one input sharding.
         self._scenes = {
-            size: jax.jit(functools.partial(_cell_scenes, env_config=env_config, config=sized[size])) for size in sized
+            size: jax.jit(functools.partial(_cell_scenes, env_config=env_config, config=sized[size]),
+                          out_shardings=self._cells_sharding)
+            for size in sized
         }
         self._rollouts = {size: jax.jit(functools.partial(_scene_rollouts, config=sized[size])) for size in sized}
         self._free_needed = jax.jit(
@@ -751,8 +755,9 @@ class Labeller:
         if len(pair) != len(cell) or (len(pair) and not (0 <= pair.min() and pair.max() < count)):
             raise ValueError(f"pair and cell must have one length and pair indices in 0..{count - 1}, got "
                              f"{len(pair)} and {len(cell)} entries, pairs {pair.min(initial=0)}..{pair.max(initial=0)}")
-        # P padded to a power of two: a new number of pairs reuses the compiled rollouts (pair
-        # indices, and so the draws, are unchanged).
+        # P padded to a power of two: a new number of pairs mostly reuses the compiled free-body count
+        # and scene selection (the MJX rollouts hold no P at all); pair indices, and so the draws,
+        # are unchanged.
         states, dims, masses = _pad_pairs((states, jnp.asarray(dims, jnp.int32), jnp.asarray(masses, jnp.float32)),
                                           len(dims))
         key, states, dims, masses, params = jax.tree.map(
@@ -808,10 +813,10 @@ def _gather(array: jax.Array) -> np.ndarray:
 
 def _bucket(size: int, chunk: int) -> int:
     """The batch shape for `size` (<= chunk) rollouts: the smallest of chunk, chunk // 4, chunk // 16
-    and chunk // 64 that holds them. A scene size then compiles for at most 4 chunk shapes per
-    pair-count bucket (each compilation costs seconds to a minute on a GPU: a short `collect` run
-    that met a new shape in every call spent most of its time compiling); the price is padding a
-    partial chunk up to 4-fold (or up to chunk // 64)."""
+    and chunk // 64 that holds them. A scene size's MJX rollouts then compile for at most 4 chunk
+    shapes, whatever the number of pairs (each compilation costs seconds to a minute on a GPU: a
+    short `collect` run that met a new shape in every call spent most of its time compiling); the
+    price is padding a partial chunk up to 4-fold (or up to chunk // 64)."""
     padded = chunk
     for _ in range(3):
         if size > padded // 4 or padded // 4 < 1:

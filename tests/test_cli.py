@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -40,7 +41,9 @@ def test_evaluate_writes_a_report_and_a_picture(tmp_path, capsys):
     assert report["batch"] == 2 and report["params"] == {"box_mass_min": 1.0, "box_mass_max": 10.0}
     assert picture_path.read_bytes()[:8] == PNG_SIGNATURE
     assert picture_path.stat().st_size > 1000
-    assert picture_path.stat().st_mode & 0o777 == report_path.stat().st_mode & 0o777  # not mkstemp's 0600
+    umask = os.umask(0)
+    os.umask(umask)
+    assert picture_path.stat().st_mode & 0o777 == 0o666 & ~umask  # a new file's usual mode, not mkstemp's 0600
     output = capsys.readouterr().out
     assert "utilisation" in output and str(report_path) in output
 
