@@ -607,6 +607,12 @@ def plan_cells(state: EnvState, dims: jax.Array, env_config: EnvConfig, config: 
     )
 
 
+def _cell_corner(state: EnvState, dims: jax.Array, cell: jax.Array, env_config: EnvConfig) -> jax.Array:
+    """(3,) int32 corner (x, y, resting height) of a box of oriented dims (3,) at flat cell x * W + y."""
+    x, y = cell // env_config.pallet_width, cell % env_config.pallet_width
+    return jnp.stack([x, y, geometry.resting_height(state.heightmap, dims, env_config)[x, y]])
+
+
 def _cell_scenes(
     states: EnvState,
     dims: jax.Array,
@@ -625,9 +631,7 @@ def _cell_scenes(
     def one(pair_index, cell_index):
         state = jax.tree.map(lambda leaf: leaf[pair_index], states)
         box = dims[pair_index]
-        x, y = cell_index // env_config.pallet_width, cell_index % env_config.pallet_width
-        resting = geometry.resting_height(state.heightmap, box, env_config)[x, y]
-        corner = jnp.stack([x, y, resting])
+        corner = _cell_corner(state, box, cell_index, env_config)
         return local_scene(state, corner, box, masses[pair_index], Noise(0.0, 0.0, 0.0), env_config, config)
 
     return jax.vmap(one)(pair, cell)
@@ -658,9 +662,7 @@ def _scene_rollouts(
 
 def _free_needed(state: EnvState, dims: jax.Array, cell: jax.Array, env_config: EnvConfig, config: PhysicsConfig):
     """() int32: free bodies the scene of a flat cell needs (the new box and its movable carriers)."""
-    x, y = cell // env_config.pallet_width, cell % env_config.pallet_width
-    resting = geometry.resting_height(state.heightmap, dims, env_config)[x, y]
-    corner = jnp.stack([x, y, resting])
+    corner = _cell_corner(state, dims, cell, env_config)
     return 1 + jnp.sum(free_candidates(state, corner, dims, env_config, config)).astype(jnp.int32)
 
 
