@@ -10,6 +10,7 @@
 #       rounds of 25 states per policy until 400 s have passed, into OUT/mask_train.tar (a shard per
 #       round and policy: more files than a device call brings back)
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh mask-eval     # issue 4: held-out data, then train and score
+#       (MASK_SEED, MASK_DEADLINE, MASK_EPOCHS override the seed 0, the 150 s of collection, the 30 epochs)
 #       expects that tar carried in at .carry/mask_train.tar (git-ignored: add `.carry/` to
 #       .git/info/exclude and carry [".whl", ".carry"]); writes OUT/mask_pipeline.tar (both data
 #       folders, scores, pictures, training metrics; no checkpoints). The steps apart, on any
@@ -41,8 +42,10 @@ for part in "$@"; do
     mask-eval)  # held out against the carried train split; then both networks trained and scored here
       work=/tmp/mask_pipeline && rm -rf "$work" && mkdir -p "$work" && tar -C "$work" -xf .carry/mask_train.tar \
         || { echo "mask-eval needs .carry/mask_train.tar (from mask-train)" >&2; exit 2; }
+      # MASK_SEED: another seed gives other held-out episodes, appended to an eval/ carried in the tar
       timeout 560 python3 experiments/mask_pipeline.py --out "$work" --collect eval --eval-states 200 \
-        --round-states 3 --deadline 150 --eval-draws 16 --epochs 30 --patience 6 --batch-size 64 --augment \
+        --round-states 3 --deadline "${MASK_DEADLINE:-150}" --eval-draws 16 --epochs "${MASK_EPOCHS:-30}" \
+        --patience 8 --batch-size 64 --augment --seed "${MASK_SEED:-0}" \
         2>&1 | quiet | grep -v "epoch [0-9]*/" | tail -30
       # orbax keeps each checkpoint in a folder named by its step: left out (a call brings back 16 MiB a file)
       tar -C "$work" --anchored --exclude='./run*/[0-9]*' -cf "$out/mask_pipeline.tar" . && ls -la "$out" ;;

@@ -7,8 +7,12 @@ the geometrically feasible cells (both counting those decided without simulating
 `physics.plan_cells`), and simulated cells only. The C reference labels a sample of the simulated
 cells with every box free (what the closest public work runs, on every feasible cell), one process
 per core, timed with warm workers; the ratios are MJX simulated cells/s over C's, and `label()`'s
-feasible cells/s end to end over C's. Compile time is measured apart (first call) from run time
-(second call). The JSON is rewritten after every fill level, so a run cut short keeps what it measured.
+feasible cells/s end to end over C's. The labeller stops each rollout once its verdict is settled
+(`PhysicsConfig.early_exit`) and streams the rest through the freed batch slots; the C pool runs every
+rollout its whole settle time, as the reference does, and `--compare-whole-length` times MJX that way
+too. Each timed call runs `--batches` chunks of rollouts (a stream, not one batch). Compile time is
+measured apart (first call) from run time (second call). The JSON is rewritten after every fill
+level, so a run cut short keeps what it measured.
 
     python benchmarks/labeling_throughput.py --out benchmarks/results/labeling.json
 """
@@ -105,9 +109,14 @@ def main(argv=None) -> int:
     parser.add_argument("--settle-time", type=float, default=physics.PhysicsConfig.settle_time)
     parser.add_argument("--contacts-per-free-body", type=int, default=physics.PhysicsConfig.contacts_per_free_body,
                         help="MJX max_contact_points per free box (0: all contacts)")
+    parser.add_argument("--batches", type=int, default=2, help="rollouts per timed call, in batches of a chunk")
+    parser.add_argument("--compare-whole-length", action="store_true",
+                        help="also time K = 1 at the largest chunk with early_exit off (every rollout its whole settle time)")
     parser.add_argument("--skip-reference", action="store_true", help="no C MuJoCo pool")
     parser.add_argument("--out", default=None, help="JSON, rewritten after every fill level")
     args = parser.parse_args(argv)
+    if args.batches < 1 or args.pairs < 1 or min(args.chunks) < 1 or min(args.draws) < 1:
+        raise SystemExit("--batches, --pairs, --chunks and --draws must be >= 1")
 
     device = jax.devices()[0]
     env_config = EnvConfig(buffer_size=5)
@@ -136,11 +145,12 @@ def main(argv=None) -> int:
             lambda h, d: geometry.geometric_feasible(geometry.resting_height(h, d, env_config), d, env_config)
         )(chosen.heightmap, dims))
         feasible_cells = int(feasible.sum())
+        rng = np.random.default_rng(level)
         for chunk in args.chunks:
-            for draws in args.draws:
-                if draws > 1 and chunk != max(args.chunks):
+            for draws, early_exit in [(d, True) for d in args.draws] + [(1, False)] * args.compare_whole_length:
+                if (draws > 1 or not early_exit) and chunk != max(args.chunks):
                     continue
-                config = dataclasses.replace(base, num_draws=draws, max_rollouts_per_call=chunk)
+                config = dataclasses.replace(base, num_draws=draws, max_rollouts_per_call=chunk, early_exit=early_exit)
                 labeller = labellers.setdefault(config, physics.Labeller(env_config, config, params))
                 plan = labeller.plan(chosen, dims)
                 pair, x, y = np.nonzero(np.asarray(plan.simulate))
@@ -148,10 +158,12 @@ def main(argv=None) -> int:
                 if simulated == 0:
                     rows.append({"fill": level, "chunk": chunk, "draws": draws, "skipped": "no cell needs simulating"})
                     continue
-                # `chunk` rollouts per timed call (cells repeated if too few), split over the scene tiers
-                # by the cells' carriers: each tier runs its share in batches of at most `chunk`.
-                cells_per_call = max(1, chunk // draws)
-                pick = np.resize(np.arange(simulated), cells_per_call)
+                # `--batches` x `chunk` rollouts per timed call (cells repeated if too few, a random
+                # sample if too many), split over the scene sizes by the cells' carriers; each size
+                # streams its share through a batch of at most `chunk` slots.
+                cells_per_call = max(1, args.batches * chunk // draws)
+                pick = (rng.permutation(simulated)[:cells_per_call] if simulated >= cells_per_call
+                        else np.resize(np.arange(simulated), cells_per_call))
                 batch = (pair[pick], x[pick] * env_config.pallet_width + y[pick])
                 start = time.perf_counter()
                 labeller.rollout_cells(jax.random.key(1), chosen, dims, masses, *batch)
@@ -161,9 +173,9 @@ def main(argv=None) -> int:
                 seconds = time.perf_counter() - start
                 rollouts_per_s = cells_per_call * draws / seconds
                 simulated_per_s = cells_per_call / seconds
-                row = {"fill": level, "chunk": chunk, "draws": draws, "pairs": args.pairs,
+                row = {"fill": level, "chunk": chunk, "draws": draws, "early_exit": early_exit, "pairs": args.pairs,
                        "distinct_states": distinct, "cells": total_cells, "simulated_cells": simulated,
-                       "batch_rollouts": cells_per_call * draws, "compile_and_first_call_s": first,
+                       "rollouts_timed": cells_per_call * draws, "compile_and_first_call_s": first,
                        "seconds": seconds, "rollouts_per_s": rollouts_per_s,
                        "simulated_cells_per_s": simulated_per_s,
                        # All L x W cells of the pairs take `simulated` simulated cells at this rate.
@@ -173,13 +185,13 @@ def main(argv=None) -> int:
                        "simulated_fraction_of_feasible": simulated / max(1, feasible_cells),
                        "stable_fraction_simulated": float(np.mean(stable))}
                 rows.append(row)
-                print(f"fill {level:2d} batch {chunk:6d} K={draws}: {row['cells_per_s']:10.0f} cells/s "
-                      f"{row['feasible_cells_per_s']:9.0f} feasible/s "
+                print(f"fill {level:2d} batch {chunk:6d} K={draws} {'early exit' if early_exit else 'whole length'}: "
+                      f"{row['cells_per_s']:10.0f} cells/s {row['feasible_cells_per_s']:9.0f} feasible/s "
                       f"{simulated_per_s:9.0f} simulated/s {rollouts_per_s:9.0f} rollouts/s "
                       f"(compile+first {first:.1f} s; {simulated} of {total_cells} cells need simulating)",
                       flush=True)
         # End to end at the largest batch, K = 1: plan, compaction, rollouts, scatter.
-        config = dataclasses.replace(base, num_draws=1, max_rollouts_per_call=max(args.chunks))
+        config = dataclasses.replace(base, num_draws=1, max_rollouts_per_call=max(args.chunks), early_exit=True)
         labeller = labellers.setdefault(config, physics.Labeller(env_config, config, params))
         labeller.label(jax.random.key(3), chosen, dims, masses)
         start = time.perf_counter()
@@ -192,13 +204,19 @@ def main(argv=None) -> int:
         rows.append(end_to_end)
         print(f"fill {level:2d} end to end label(): {end_to_end['cells_per_s']:10.0f} cells/s "
               f"{end_to_end['feasible_cells_per_s']:9.0f} feasible/s", flush=True)
+        whole = [r for r in rows if r.get("fill") == level and r.get("early_exit") is False]
+        exit_rows = [r for r in rows if r.get("fill") == level and r.get("early_exit") and r.get("draws") == 1
+                     and r.get("chunk") == max(args.chunks)]
+        if whole and exit_rows:
+            report.setdefault("early_exit_speedup", {})[str(level)] = (
+                exit_rows[0]["rollouts_per_s"] / whole[0]["rollouts_per_s"])
         if args.workers > 0 and args.reference_cells > 0 and not args.skip_reference:
             plan = labellers[next(iter(labellers))].plan(chosen, dims)
             ref = reference_rate(chosen, dims, masses, plan, env_config, base, params, args.workers,
                                  args.reference_cells, jax.random.key(3))
             report["reference"][str(level)] = ref
             best = max((r["simulated_cells_per_s"] for r in rows if r.get("fill") == level and r.get("draws") == 1
-                        and "simulated_cells_per_s" in r), default=float("nan"))
+                        and r.get("early_exit") and "simulated_cells_per_s" in r), default=float("nan"))
             ref["mjx_best_simulated_cells_per_s"] = best
             ref["speedup"] = best / ref["cells_per_s"]
             # The pool labels every feasible cell by simulating it (no shortcuts): end to end against that.

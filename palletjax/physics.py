@@ -76,6 +76,16 @@ class PhysicsConfig:
     # 30-box scenes; it drops the shallowest contacts, flush side contacts first (on 8 DBL states at 30
     # boxes, 44 % of 4-free scenes had more touching pairs than the cap allows, support contacts never).
     contacts_per_free_body: int = 16
+    # Early exit: the labeller's rollouts run in segments of `check_every` s and stop at the first check
+    # where the verdict is settled: a box past the move or turn threshold (unstable), or, from
+    # `rest_after` on, every free box slower than `rest_speed` and `rest_spin` (stable). Finished rollouts
+    # free their batch slots for waiting ones. Off, every rollout runs the whole `settle_time` (the C
+    # reference always does). The physics judge of the environment always settles the whole time.
+    early_exit: bool = True
+    check_every: float = 0.1  # s of simulated time between checks: whole steps dividing settle_time, or >= it
+    rest_after: float = 0.2  # s; a rest verdict before this is not trusted (a box on a knife edge starts slowly)
+    rest_speed: float = 0.05  # in/s, every free box's centre
+    rest_spin: float = 1.0  # deg/s, every free box's angular speed
 
     def __post_init__(self) -> None:
         checks = {
@@ -96,6 +106,10 @@ class PhysicsConfig:
             "hard_threshold": (1e-6, 1.0),
             "max_rollouts_per_call": (1, 10_000_000),
             "contacts_per_free_body": (0, 1024),
+            "check_every": (0.0005, 5.0),
+            "rest_after": (0.0, 5.0),
+            "rest_speed": (0.0, 100.0),
+            "rest_spin": (0.0, 1000.0),
         }
         integers = ("solver_iterations", "line_search_iterations", "max_free", "max_static", "num_draws",
                     "max_rollouts_per_call", "decide_ring", "contacts_per_free_body")
@@ -107,6 +121,14 @@ class PhysicsConfig:
                 raise ValueError(f"PhysicsConfig.{name} must be a number in {low}..{high}, got {value!r}")
             if not (low <= value <= high):
                 raise ValueError(f"PhysicsConfig.{name} must be in {low}..{high}, got {value!r}")
+        if not isinstance(self.early_exit, (bool, np.bool_)):
+            raise ValueError(f"PhysicsConfig.early_exit must be True or False, got {self.early_exit!r}")
+        segment = self.check_every / self.timestep
+        if self.early_exit and segment < self.num_steps and (
+                abs(segment - round(segment)) > 1e-6 or self.num_steps % max(1, round(segment))):
+            raise ValueError(f"PhysicsConfig.check_every must be a whole number of timesteps ({self.timestep} s) that "
+                             f"divides settle_time ({self.num_steps} steps), got {self.check_every} "
+                             "(or set early_exit=False)")
         if any(not (1 <= tier <= self.max_free) for tier in self.free_tiers):
             raise ValueError(f"PhysicsConfig.free_tiers must lie in 1..max_free={self.max_free}, got {self.free_tiers!r}")
 
@@ -119,6 +141,11 @@ class PhysicsConfig:
     def num_steps(self) -> int:
         """Physics steps per rollout."""
         return int(round(self.settle_time / self.timestep))
+
+    @property
+    def segment_steps(self) -> int:
+        """Physics steps between the labeller's checks: all of them without early exit."""
+        return min(int(round(self.check_every / self.timestep)), self.num_steps) if self.early_exit else self.num_steps
 
 
 def default_tiers(max_free: int) -> tuple[int, ...]:
@@ -431,26 +458,80 @@ class Rollout(NamedTuple):
     quaternion: jax.Array  # (F, 4), settled orientations
 
 
-def simulate(scene: Scene, config: PhysicsConfig) -> Rollout:
-    """Settle one scene in MJX for `config.num_steps` steps and judge it. vmap for batches."""
-    num_free, num_static = scene.free_half_size.shape[0], scene.static_half_size.shape[0]
-    _, base = scene_model(num_free, num_static, config)
-    model = _scene_model(base, scene)
-    qpos = jnp.concatenate([scene.free_position * INCH, scene.free_quaternion], axis=-1).reshape(-1)
-    data = mjx.make_data(model).replace(qpos=qpos)
+def _settle(model: mjx.Model, qpos: jax.Array, qvel: jax.Array, warmstart: jax.Array, num_steps: int):
+    """num_steps MJX steps from (qpos (7F,), qvel (6F,), the solver's qacc warm start (6F,)): the same
+    three after, so a rollout can go on in a later call exactly where it stopped."""
+    data = mjx.make_data(model).replace(qpos=qpos, qvel=qvel, qacc_warmstart=warmstart)
+    data, _ = jax.lax.scan(lambda data, _: (mjx.step(model, data), None), data, None, length=num_steps)
+    return data.qpos, data.qvel, data.qacc_warmstart
 
-    def body(data, _):
-        return mjx.step(model, data), None
 
-    data, _ = jax.lax.scan(body, data, None, length=config.num_steps)
-    final = data.qpos.reshape(num_free, 7)
+def _judge(scene: Scene, qpos: jax.Array, config: PhysicsConfig) -> Rollout:
+    """The verdict on a scene's free boxes at qpos (7F,): every active one within the thresholds."""
+    final = qpos.reshape(-1, 7)
     position = final[:, :3] / INCH
     quaternion = final[:, 3:] / jnp.linalg.norm(final[:, 3:], axis=-1, keepdims=True)
     moved = jnp.linalg.norm(position - scene.free_position, axis=-1)
     turned = rotation_angle(scene.free_quaternion, quaternion)
     ok = (moved < config.move_threshold) & (turned < config.turn_threshold) & jnp.all(jnp.isfinite(final), -1)
-    stable = jnp.all(ok | ~scene.free_active)
-    return Rollout(stable, position, quaternion)
+    return Rollout(jnp.all(ok | ~scene.free_active), position, quaternion)
+
+
+def _at_rest(scene: Scene, qvel: jax.Array, config: PhysicsConfig) -> jax.Array:
+    """() bool: every active free box slower than rest_speed (in/s) and rest_spin (deg/s); qvel (6F,)."""
+    velocity = qvel.reshape(-1, 6)  # a free joint's (linear m/s, angular rad/s)
+    slow = (jnp.linalg.norm(velocity[:, :3], axis=-1) / INCH < config.rest_speed) & (
+        jnp.rad2deg(jnp.linalg.norm(velocity[:, 3:], axis=-1)) < config.rest_spin
+    )
+    return jnp.all(slow | ~scene.free_active)
+
+
+def _initial_qpos(scene: Scene) -> jax.Array:
+    """(7F,) MuJoCo qpos of a scene's free boxes (SI)."""
+    return jnp.concatenate([scene.free_position * INCH, scene.free_quaternion], axis=-1).reshape(-1)
+
+
+def simulate(scene: Scene, config: PhysicsConfig) -> Rollout:
+    """Settle one scene in MJX for `config.num_steps` steps and judge it. vmap for batches."""
+    num_free, num_static = scene.free_half_size.shape[0], scene.static_half_size.shape[0]
+    _, base = scene_model(num_free, num_static, config)
+    model = _scene_model(base, scene)
+    zeros = jnp.zeros((6 * num_free,))
+    qpos, _, _ = _settle(model, _initial_qpos(scene), zeros, zeros, config.num_steps)
+    return _judge(scene, qpos, config)
+
+
+class Flight(NamedTuple):
+    """Rollouts in progress, one per batch slot (B,): each goes on from where the last segment left it."""
+
+    scene: Scene  # (B, ...) the scene with its draw of the noise applied
+    qpos: jax.Array  # (B, 7F)
+    qvel: jax.Array  # (B, 6F)
+    warmstart: jax.Array  # (B, 6F) the solver's qacc warm start
+    steps: jax.Array  # (B,) int32 steps simulated so far
+
+
+class Checked(NamedTuple):
+    """What the check after a segment says of each slot (B,)."""
+
+    finished: jax.Array  # bool: the verdict is settled (or the settle time is over)
+    stable: jax.Array  # bool: the verdict (meaningful where finished)
+
+
+def _advance(flight: Flight, config: PhysicsConfig) -> tuple[Flight, Checked]:
+    """One segment (`config.segment_steps`) of every slot's rollout, then the check."""
+    num_free, num_static = flight.scene.free_half_size.shape[1], flight.scene.static_half_size.shape[1]
+    _, base = scene_model(num_free, num_static, config)
+
+    def one(scene, qpos, qvel, warmstart, steps):
+        qpos, qvel, warmstart = _settle(_scene_model(base, scene), qpos, qvel, warmstart, config.segment_steps)
+        steps = steps + config.segment_steps
+        stable = _judge(scene, qpos, config).stable
+        rest = _at_rest(scene, qvel, config) & (steps * config.timestep >= config.rest_after - 1e-9)
+        finished = (steps >= config.num_steps) | (config.early_exit & (~stable | rest))
+        return Flight(scene, qpos, qvel, warmstart, steps), Checked(finished, stable)
+
+    return jax.vmap(one)(*flight)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -637,27 +718,45 @@ def _cell_scenes(
     return jax.vmap(one)(pair, cell)
 
 
-def _scene_rollouts(
-    key: jax.Array, scenes: Scene, pair: jax.Array, cell: jax.Array, config: PhysicsConfig, params: PhysicsParams
-) -> jax.Array:
-    """(M,) noise-free scenes of (pair, flat cell) -> (M, K) bool stable, one rollout per draw.
+def _fresh_flight(
+    key: jax.Array, scenes: Scene, pair: jax.Array, cell: jax.Array, draw: jax.Array, num_draws: int,
+    params: PhysicsParams,
+) -> Flight:
+    """(B,) noise-free scenes of (pair, flat cell) and a draw index each in 0..K-1 -> rollouts at their start.
 
-    Its shapes hold no pair count: one compilation per scene size and chunk shape serves every batch.
+    The draw is the `draw`-th of the cell's K (`cell_noise`), whatever the batch: the new box (free
+    slot 0) is shifted and turned by it, exactly as local_scene would.
     """
 
-    def one(nominal: Scene, pair_index, cell_index):
-        noise = cell_noise(key, pair_index, cell_index, config.num_draws, params)
+    def one(nominal: Scene, pair_index, cell_index, draw_index):
+        noise = jax.tree.map(lambda part: part[draw_index], cell_noise(key, pair_index, cell_index, num_draws, params))
+        scene = nominal.replace(
+            free_position=nominal.free_position.at[0].add(jnp.stack([noise.dx, noise.dy, jnp.zeros_like(noise.dx)])),
+            free_quaternion=nominal.free_quaternion.at[0].set(yaw_quaternion(noise.yaw)),
+        )
+        zeros = jnp.zeros((6 * scene.free_half_size.shape[0],))
+        return Flight(scene, _initial_qpos(scene), zeros, zeros, jnp.int32(0))
 
-        def draw(dx, dy, yaw):
-            scene = nominal.replace(
-                free_position=nominal.free_position.at[0].add(jnp.stack([dx, dy, jnp.zeros_like(dx)])),
-                free_quaternion=nominal.free_quaternion.at[0].set(yaw_quaternion(yaw)),
-            )
-            return simulate(scene, config).stable
+    return jax.vmap(one)(scenes, pair, cell, draw)
 
-        return jax.vmap(draw)(noise.dx, noise.dy, noise.yaw)
 
-    return jax.vmap(one)(scenes, pair, cell)
+@functools.lru_cache(maxsize=32)
+def _advance_program(config: PhysicsConfig, sharding: jax.sharding.NamedSharding):
+    """The jitted `_advance` for a config whose fields the rollouts do not read are normalised, shared
+    by every Labeller (one per K, per chunk size, per test...) on the same devices."""
+    return jax.jit(functools.partial(_advance, config=config), out_shardings=sharding, donate_argnums=0)
+
+
+def _compiled_advance(config: PhysicsConfig, sharding: jax.sharding.NamedSharding):
+    """`_advance_program` of config with the draws, chunk, threshold and shortcut fields normalised."""
+    unread = {"num_draws": 1, "max_rollouts_per_call": 1, "hard_threshold": 0.5, "skip_floor": False,
+              "skip_solid": False, "skip_toppling": False, "decide_margin": 0.0, "decide_ring": 0}
+    return _advance_program(dataclasses.replace(config, **unread), sharding)
+
+
+def _merge(flight: Flight, fresh: Flight, refill: jax.Array) -> Flight:
+    """The fresh rollouts in the slots where refill (B,) is set, the flight's elsewhere."""
+    return jax.tree.map(lambda old, new: jnp.where(refill.reshape((-1,) + (1,) * (old.ndim - 1)), new, old), flight, fresh)
 
 
 def _free_needed(state: EnvState, dims: jax.Array, cell: jax.Array, env_config: EnvConfig, config: PhysicsConfig):
@@ -702,19 +801,24 @@ class Labeller:
         self._cells_sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec("cells"))
         self._replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
         self._plan = jax.jit(jax.vmap(lambda s, d: plan_cells(s, d, env_config, config)))
-        # Per scene size, the scene selection (cheap to compile; its shapes hold the pair count) and the
-        # MJX rollouts (expensive to compile; their shapes hold only the chunk). PhysicsParams is an
-        # argument, not a constant, so new noise scales reuse them. Each cell goes to the smallest
-        # scene that holds its free carriers.
+        # Per scene size: the rollouts' start, scene selection and draws (cheap to compile; its shapes
+        # hold the pair count), and a segment of MJX steps with its check (expensive to compile; its
+        # shapes hold only the batch width). PhysicsParams is an argument, not a constant, so new noise
+        # scales reuse them. Each cell goes to the smallest scene that holds its free carriers.
         sized = {size: dataclasses.replace(config, max_free=size, free_tiers=()) for size in config.scene_sizes}
-        # Scenes come out split over the devices like the cells they belong to (left to the compiler,
-        # some leaves came back replicated), so the rollouts always see one input sharding.
-        self._scenes = {
-            size: jax.jit(functools.partial(_cell_scenes, env_config=env_config, config=sized[size]),
-                          out_shardings=self._cells_sharding)
+        # Rollouts come out split over the devices like the cells they belong to (left to the compiler,
+        # some leaves came back replicated), so the segments always see one input sharding.
+        cells = self._cells_sharding
+        self._fresh = {
+            size: jax.jit(
+                lambda key, states, dims, masses, pair, cell, draw, params, size=size: _fresh_flight(
+                    key, _cell_scenes(states, dims, masses, pair, cell, env_config, sized[size]), pair, cell, draw,
+                    config.num_draws, params),
+                out_shardings=cells)
             for size in sized
         }
-        self._rollouts = {size: jax.jit(functools.partial(_scene_rollouts, config=sized[size])) for size in sized}
+        self._advance = {size: _compiled_advance(sized[size], cells) for size in sized}
+        self._merge = jax.jit(_merge, out_shardings=cells, donate_argnums=0)
         self._free_needed = jax.jit(
             lambda states, dims, pair, cell: jax.vmap(
                 lambda p, c: _free_needed(jax.tree.map(lambda leaf: leaf[p], states), dims[p], c, env_config, config)
@@ -781,16 +885,49 @@ class Labeller:
         return stable
 
     def _rollout_chunks(self, free_bodies, key, states, dims, masses, params, pair, cell) -> np.ndarray:
-        """Cells through the scene of `free_bodies` free boxes, in chunks sharded over the devices."""
-        chunk = max(1, self.config.max_rollouts_per_call // self.config.num_draws)
-        results = [np.zeros((0, self.config.num_draws), bool)]
-        for size, pair_chunk, cell_chunk in _chunks(pair, cell, chunk, multiple=self.mesh.size):
-            pair_chunk = self._put(pair_chunk, self._cells_sharding)
-            cell_chunk = self._put(cell_chunk, self._cells_sharding)
-            scenes = self._scenes[free_bodies](states, dims, masses, pair_chunk, cell_chunk)
-            stable = self._rollouts[free_bodies](key, scenes, pair_chunk, cell_chunk, params=params)
-            results.append(_gather(stable)[:size])
-        return np.concatenate(results)
+        """(M,) cells through the scene of `free_bodies` free boxes -> (M, K) bool stable.
+
+        The M x K rollouts stream through a batch of at most `max_rollouts_per_call` slots sharded over
+        the devices (the `_bucket` shape of M x K if fewer), a segment of `segment_steps` at a time:
+        after each, the finished ones leave and waiting ones take their slots. A rollout's steps are
+        the same wherever it runs, so only the early exit (a PhysicsConfig switch) changes a verdict.
+        The batch keeps its width to the end (a narrower one would be another MJX compilation): the
+        last rollouts cost at most one whole-length batch.
+        """
+        draws = self.config.num_draws
+        total = len(pair) * draws
+        item_cell = np.repeat(np.arange(len(pair)), draws)  # rollout r: cell r // K, draw r % K
+        item_draw = np.tile(np.arange(draws, dtype=np.int32), len(pair))
+        stable = np.zeros(total, bool)
+        chunk = self.config.max_rollouts_per_call
+        width = self._width(min(total, chunk))
+        slot = np.full(width, -1)  # the rollout in each slot, -1: none
+        waiting, flight = 0, None
+        while True:
+            empty = np.nonzero(slot < 0)[0][: total - waiting]
+            if len(empty):  # waiting rollouts take the free slots (empty slots of a first batch: dummies)
+                refill = np.zeros(width, bool)
+                refill[empty] = True
+                slot[empty] = np.arange(waiting, waiting + len(empty))
+                waiting += len(empty)
+                index = np.where(refill, slot, 0)
+                pair_slot = np.where(refill, pair[item_cell[index]], 0).astype(np.int32)
+                cell_slot = np.where(refill, cell[item_cell[index]], 0).astype(np.int32)
+                draw_slot = np.where(refill, item_draw[index], 0).astype(np.int32)
+                fresh = self._fresh[free_bodies](key, states, dims, masses, *(
+                    self._put(part, self._cells_sharding) for part in (pair_slot, cell_slot, draw_slot)), params)
+                flight = fresh if flight is None else self._merge(flight, fresh, self._put(refill, self._cells_sharding))
+            if not np.any(slot >= 0):
+                break
+            flight, checked = self._advance[free_bodies](flight)
+            finished = _gather(checked.finished) & (slot >= 0)
+            stable[slot[finished]] = _gather(checked.stable)[finished]
+            slot[finished] = -1
+        return stable.reshape(len(pair), draws)
+
+    def _width(self, size: int) -> int:
+        """The batch width for `size` rollouts: its `_bucket` shape, a multiple of the device count."""
+        return -(-_bucket(size, self.config.max_rollouts_per_call) // self.mesh.size) * self.mesh.size
 
     @staticmethod
     def _put(array: np.ndarray, sharding: jax.sharding.NamedSharding) -> jax.Array:

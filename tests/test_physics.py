@@ -282,6 +282,37 @@ def test_box_on_the_floor_is_stable(labeller):
     assert c_stable(empty, BRICK_DIMS, BRICK_MASS, cells, noise, CONFIG).all()
 
 
+def counting_segments(labeller: Labeller, size: int) -> list:
+    """Wraps the labeller's MJX segment of scene size `size`: the list grows by one per call."""
+    calls, advance = [], labeller._advance[size]
+    labeller._advance[size] = lambda flight: calls.append(1) or advance(flight)
+    return calls
+
+
+def test_rollouts_at_rest_stop_at_rest_after():
+    """126 floor rollouts (63 cells, K = 2) in a batch of 64: each stops at the first check from
+    rest_after on (0.2 s, the second of four), so the two batches take 2 + 2 segments, not 4 + 4."""
+    labeller = Labeller(ENV, CONFIG, NOISY)
+    calls = counting_segments(labeller, CONFIG.max_free)
+    labels = label_one(labeller, KEY, build())
+    assert np.asarray(labels.probability[0]).sum() == 63
+    checks_to_rest = round(CONFIG.rest_after / CONFIG.check_every)
+    assert checks_to_rest == 2 and CONFIG.num_steps // CONFIG.segment_steps == 4
+    assert len(calls) == 2 * checks_to_rest
+
+
+def test_a_narrow_batch_streams_the_rollouts_to_the_same_labels(tower, tower_labels):
+    """The tower's rollouts through 16 slots instead of 64: finished ones leave early, waiting ones take
+    their slots mid-batch, and every verdict is the one the wide batch gave."""
+    narrow = Labeller(ENV, dataclasses.replace(CONFIG, max_rollouts_per_call=16), NOISY)
+    calls = counting_segments(narrow, CONFIG.max_free)
+    labels = label_one(narrow, KEY, tower)
+    np.testing.assert_array_equal(np.asarray(labels.probability), np.asarray(tower_labels.probability))
+    rollouts = int(np.asarray(labels.simulated).sum()) * CONFIG.num_draws
+    whole_length = -(-rollouts // 16) * (CONFIG.num_steps // CONFIG.segment_steps)
+    assert rollouts > 64 and len(calls) < 0.75 * whole_length, (len(calls), whole_length)
+
+
 def test_brick_centred_on_a_narrow_tower_is_stable_though_the_support_rule_rejects_it(tower):
     cell = (3, 4)  # brick on x 3..13, y 4..12: centre (8, 8), the tower's centre; 36 of 80 cells supported
     features = geometry.placement_features(tower.heightmap, jnp.asarray(BRICK_DIMS), ENV)
@@ -538,6 +569,10 @@ def test_brick_centred_on_a_solid_tower_is_decided_stable_and_the_c_reference_ag
         ("num_draws", "4"),
         ("max_free", True),
         ("free_tiers", (9,)),
+        ("check_every", 0.03),  # not a whole number of 4 ms steps
+        ("check_every", 0.2),  # does not divide the default 0.5 s
+        ("rest_speed", -1.0),
+        ("early_exit", 1),
     ],
 )
 def test_bad_physics_config_names_the_field(field, value):
@@ -671,9 +706,11 @@ def test_a_new_number_of_pairs_reuses_the_compiled_labeller():
         plan = labeller.plan(states, dims)
         assert plan.simulate.shape == (count, ENV.pallet_length, ENV.pallet_width)
         results.append(labeller.rollout_cells(KEY, states, dims, masses, pair, flat))
-        caches.append((labeller._plan._cache_size(), labeller._scenes[2]._cache_size(),
-                       labeller._rollouts[2]._cache_size()))
-    assert caches == [(1, 1, 1), (1, 1, 1), (2, 2, 1)], caches
+        caches.append((labeller._plan._cache_size(), labeller._fresh[2]._cache_size(),
+                       labeller._advance[2]._cache_size()))
+    # The MJX segment is shared by every labeller of this config (another test may have compiled it).
+    assert caches[0][2] >= 1 and all(entry == (*entry[:2], caches[0][2]) for entry in caches), caches
+    assert [entry[:2] for entry in caches] == [(1, 1), (1, 1), (2, 2)], caches
     np.testing.assert_array_equal(results[0], results[1])
     np.testing.assert_array_equal(results[0], results[2])
     # Pairs that do not line up are refused before any padding could clamp or drop them.
