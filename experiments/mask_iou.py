@@ -115,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--validation-fraction", type=float, default=None,
                         help="default: the one the run was trained with")
     parser.add_argument("--threshold", type=float, default=0.5, help="learned mask: probability >= this")
+    parser.add_argument("--sweep", type=float, nargs="*", default=[0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9],
+                        help="also score the learned mask at these thresholds (its operating points), all samples")
     parser.add_argument("--seed", type=int, default=0, help="key of the single-draw labels")
     parser.add_argument("--exclude-seen", nargs="*", default=[], metavar="DATA",
                         help="drop samples whose heightmap and box one of these datasets holds (the training data)")
@@ -124,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                                       "mask_iou.json"))
     args = parser.parse_args(argv)
+    if not all(0.0 < value < 1.0 for value in [args.threshold, *args.sweep]):
+        raise SystemExit(f"--threshold and --sweep must lie in (0, 1), got {args.threshold} and {args.sweep}")
 
     model, params, saved = mask_model.load_trained(args.run)
     fraction = args.validation_fraction
@@ -176,6 +180,9 @@ def main(argv: list[str] | None = None) -> int:
         cells = geometric & rows[:, None, None]
         table[group] = {label: {mask: classification(masks[mask], labels[label], cells) for mask in MASKS}
                         for label in LABELS}
+    # The learned mask's operating points: a higher threshold trades recall for fewer false-stable cells.
+    sweep = {f"{value:g}": {label: classification((probability_learned >= value) & geometric, labels[label], geometric)
+                            for label in LABELS} for value in args.sweep}
     calibration = mask_model.finalize_metrics(mask_model.metric_counts(
         jnp.asarray(probability_learned), jnp.asarray(samples.probability), jnp.asarray(geometric)))
 
@@ -188,8 +195,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{label:12s} {mask:8s} {m['iou']:7.4f} {m['precision']:7.4f} {m['recall']:7.4f} "
                   f"{m['false_stable_rate']:13.4f}")
     print(f"learned calibration: ECE {calibration['ece']:.4f}")
+    for value, scores in sweep.items():
+        m = scores["denoised"]
+        print(f"learned at threshold {value}: denoised IoU {m['iou']:.4f}, false-stable {m['false_stable_rate']:.4f}")
     report = {
-        "table": table, "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
+        "table": table, "threshold_sweep": sweep, "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
         "samples": len(samples), "excluded_as_seen": excluded, "geometric_cells": int(geometric.sum()), "num_draws": draws,
         "split": args.split, "validation_fraction": fraction, "threshold": args.threshold,
         "data": [os.path.abspath(d) for d in args.data], "run": os.path.abspath(args.run),
