@@ -145,7 +145,6 @@ def main(argv=None) -> int:
             lambda h, d: geometry.geometric_feasible(geometry.resting_height(h, d, env_config), d, env_config)
         )(chosen.heightmap, dims))
         feasible_cells = int(feasible.sum())
-        rng = np.random.default_rng(level)
         for chunk in args.chunks:
             for draws, early_exit in [(d, True) for d in args.draws] + [(1, False)] * args.compare_whole_length:
                 if (draws > 1 or not early_exit) and chunk != max(args.chunks):
@@ -162,6 +161,7 @@ def main(argv=None) -> int:
                 # sample if too many), split over the scene sizes by the cells' carriers; each size
                 # streams its share through a batch of at most `chunk` slots.
                 cells_per_call = max(1, args.batches * chunk // draws)
+                rng = np.random.default_rng((level, chunk, draws))  # early exit and whole length: the same cells
                 pick = (rng.permutation(simulated)[:cells_per_call] if simulated >= cells_per_call
                         else np.resize(np.arange(simulated), cells_per_call))
                 batch = (pair[pick], x[pick] * env_config.pallet_width + y[pick])
@@ -175,6 +175,8 @@ def main(argv=None) -> int:
                 simulated_per_s = cells_per_call / seconds
                 row = {"fill": level, "chunk": chunk, "draws": draws, "early_exit": early_exit, "pairs": args.pairs,
                        "distinct_states": distinct, "cells": total_cells, "simulated_cells": simulated,
+                       # The first call compiles what no earlier row did (rows of one width share the
+                       # MJX segments), so this is not comparable across rows.
                        "rollouts_timed": cells_per_call * draws, "compile_and_first_call_s": first,
                        "seconds": seconds, "rollouts_per_s": rollouts_per_s,
                        "simulated_cells_per_s": simulated_per_s,
@@ -219,6 +221,10 @@ def main(argv=None) -> int:
                         and r.get("early_exit") and "simulated_cells_per_s" in r), default=float("nan"))
             ref["mjx_best_simulated_cells_per_s"] = best
             ref["speedup"] = best / ref["cells_per_s"]
+            # The pool runs every rollout its whole settle time: MJX the same way, cell for cell.
+            whole_best = max((r["simulated_cells_per_s"] for r in whole), default=float("nan"))
+            ref["mjx_whole_length_simulated_cells_per_s"] = whole_best
+            ref["speedup_whole_length"] = whole_best / ref["cells_per_s"]
             # The pool labels every feasible cell by simulating it (no shortcuts): end to end against that.
             ref["end_to_end_feasible_speedup"] = end_to_end["feasible_cells_per_s"] / ref["cells_per_s"]
             print(f"fill {level:2d} C MuJoCo pool ({args.workers} processes, all boxes free): "

@@ -47,7 +47,7 @@ def watch(labeller: physics.Labeller, size: int, key, states, dims, masses, pair
     put = lambda part: labeller._put(np.asarray(part, np.int32), labeller._cells_sharding)  # noqa: E731
     flight = labeller._fresh[size](key, states, dims, masses, put(pair), put(cell), put(draw), params)
     stable, speed, spin = [], [], []
-    for _ in range(config.num_steps // config.segment_steps):
+    for _ in range(-(-config.num_steps // config.segment_steps)):
         flight, checked = labeller._advance[size](flight)
         velocity = np.asarray(flight.qvel).reshape(len(pair), -1, 6)
         active = np.asarray(flight.scene.free_index) > -2
@@ -57,9 +57,9 @@ def watch(labeller: physics.Labeller, size: int, key, states, dims, masses, pair
     return np.stack(stable, 1), np.stack(speed, 1), np.stack(spin, 1)
 
 
-def early_verdict(stable, speed, spin, check_times, rest_speed, rest_spin, rest_after):
+def early_verdict(stable, speed, spin, check_steps, rest_speed, rest_spin, rest_steps):
     """The labeller's rule on watched rollouts: (M,) verdict and (M,) checks run."""
-    rest = (speed < rest_speed) & (spin < rest_spin) & (check_times[None] >= rest_after - 1e-9)
+    rest = (speed < rest_speed) & (spin < rest_spin) & (check_steps[None] >= rest_steps)
     stop = ~stable | rest
     stop[:, -1] = True
     first = np.argmax(stop, axis=1)
@@ -90,14 +90,15 @@ def main(argv=None) -> int:
         collected.append(states)
     states = jax.tree.map(lambda *leaves: jnp.concatenate(leaves), *collected)
     dims, masses = first_buffer_box(jax.random.fold_in(key, 99), states, env_config)
-    states, dims, masses = physics._pad_pairs((states, dims, masses), len(dims))
-    plan = np.asarray(labeller.plan(states, dims).simulate)
+    plan = np.asarray(labeller.plan(states, dims).simulate)  # (P, L, W): the real pairs only
     pair, x, y = np.nonzero(plan)
     cell = (x * env_config.pallet_width + y).astype(np.int32)
     needed = np.asarray(labeller._free_needed(states, dims, jnp.asarray(pair), jnp.asarray(cell)))
     tier = np.searchsorted(np.asarray(config.scene_sizes), np.minimum(needed, config.max_free))
     rng = np.random.default_rng(args.seed)
-    check_times = config.timestep * config.segment_steps * np.arange(1, config.num_steps // config.segment_steps + 1)
+    segments = -(-config.num_steps // config.segment_steps)
+    check_steps = np.minimum(config.segment_steps * np.arange(1, segments + 1), config.num_steps)
+    check_times = config.timestep * check_steps
     watched = {"stable": [], "speed": [], "spin": [], "size": []}
     start = time.perf_counter()
     for index, size in enumerate(config.scene_sizes):
@@ -123,13 +124,14 @@ def main(argv=None) -> int:
     checks = len(check_times)
     rules = []
     for rest_speed, rest_spin, rest_after in itertools.product(SPEEDS, SPINS, AFTERS):
-        verdict, used = early_verdict(stable, speed, spin, check_times, rest_speed, rest_spin, rest_after)
+        rest_steps = dataclasses.replace(config, rest_after=rest_after).rest_steps
+        verdict, used = early_verdict(stable, speed, spin, check_steps, rest_speed, rest_spin, rest_steps)
         rules.append({"rest_speed": rest_speed, "rest_spin": rest_spin, "rest_after": rest_after,
                       "changed": int(np.sum(verdict != full)),
                       "stable_made_unstable": int(np.sum(full & ~verdict)),
                       "unstable_made_stable": int(np.sum(~full & verdict)),
                       "mean_checks": float(used.mean()), "step_saving": checks / float(used.mean())})
-    default = early_verdict(stable, speed, spin, check_times, config.rest_speed, config.rest_spin, config.rest_after)
+    default = early_verdict(stable, speed, spin, check_steps, config.rest_speed, config.rest_spin, config.rest_steps)
     # A verdict of unstable that would later turn stable again: what the move/turn exit alone changes.
     unstable_then_stable = int(np.sum(~stable[:, :-1].all(1) & full))
     report = {

@@ -69,7 +69,7 @@ class PhysicsConfig:
     decide_ring: int = 1
     num_draws: int = 1  # K noise draws per cell (1 = the paper's single draw)
     hard_threshold: float = 0.5  # hard label = probability >= this
-    max_rollouts_per_call: int = 8192  # chunk size of one batched MJX call
+    max_rollouts_per_call: int = 8192  # batch width: rollouts in flight at once in one MJX call
     # MJX's `max_contact_points`: keep only the deepest `contacts_per_free_body * F` contacts of a scene
     # of F free boxes for the solver (0: keep all 4 per box pair, most of them far apart and idle).
     # 16 gave the uncapped verdicts on every one of 672 rollouts compared (CPU) and ran 2.3x faster on
@@ -82,8 +82,9 @@ class PhysicsConfig:
     # free their batch slots for waiting ones. Off, every rollout runs the whole `settle_time` (the C
     # reference always does). The physics judge of the environment always settles the whole time.
     early_exit: bool = True
-    check_every: float = 0.1  # s of simulated time between checks: whole steps dividing settle_time, or >= it
-    rest_after: float = 0.2  # s; a rest verdict before this is not trusted (a box on a knife edge starts slowly)
+    check_every: float = 0.1  # s between checks, rounded to whole steps (the last segment may be shorter)
+    rest_after: float = 0.2  # s, rounded up to whole steps; a rest verdict before this is not trusted (a box
+    # on a knife edge starts slowly)
     rest_speed: float = 0.05  # in/s, every free box's centre
     rest_spin: float = 1.0  # deg/s, every free box's angular speed
 
@@ -123,12 +124,6 @@ class PhysicsConfig:
                 raise ValueError(f"PhysicsConfig.{name} must be in {low}..{high}, got {value!r}")
         if not isinstance(self.early_exit, (bool, np.bool_)):
             raise ValueError(f"PhysicsConfig.early_exit must be True or False, got {self.early_exit!r}")
-        segment = self.check_every / self.timestep
-        if self.early_exit and segment < self.num_steps and (
-                abs(segment - round(segment)) > 1e-6 or self.num_steps % max(1, round(segment))):
-            raise ValueError(f"PhysicsConfig.check_every must be a whole number of timesteps ({self.timestep} s) that "
-                             f"divides settle_time ({self.num_steps} steps), got {self.check_every} "
-                             "(or set early_exit=False)")
         if any(not (1 <= tier <= self.max_free) for tier in self.free_tiers):
             raise ValueError(f"PhysicsConfig.free_tiers must lie in 1..max_free={self.max_free}, got {self.free_tiers!r}")
 
@@ -144,8 +139,15 @@ class PhysicsConfig:
 
     @property
     def segment_steps(self) -> int:
-        """Physics steps between the labeller's checks: all of them without early exit."""
-        return min(int(round(self.check_every / self.timestep)), self.num_steps) if self.early_exit else self.num_steps
+        """Physics steps between the labeller's checks (at least 1): all of them without early exit."""
+        if not self.early_exit:
+            return self.num_steps
+        return min(max(1, int(round(self.check_every / self.timestep))), self.num_steps)
+
+    @property
+    def rest_steps(self) -> int:
+        """Steps before which a rest verdict is not taken: `rest_after` rounded up to whole steps."""
+        return int(np.ceil(round(self.rest_after / self.timestep, 6)))
 
 
 def default_tiers(max_free: int) -> tuple[int, ...]:
@@ -458,11 +460,22 @@ class Rollout(NamedTuple):
     quaternion: jax.Array  # (F, 4), settled orientations
 
 
-def _settle(model: mjx.Model, qpos: jax.Array, qvel: jax.Array, warmstart: jax.Array, num_steps: int):
+def _settle(model: mjx.Model, qpos: jax.Array, qvel: jax.Array, warmstart: jax.Array, num_steps: int,
+            limit: jax.Array | None = None):
     """num_steps MJX steps from (qpos (7F,), qvel (6F,), the solver's qacc warm start (6F,)): the same
-    three after, so a rollout can go on in a later call exactly where it stopped."""
+    three after, so a rollout can go on in a later call exactly where it stopped. With `limit` (a
+    traced step count), the steps from the limit on leave the state as it was."""
     data = mjx.make_data(model).replace(qpos=qpos, qvel=qvel, qacc_warmstart=warmstart)
-    data, _ = jax.lax.scan(lambda data, _: (mjx.step(model, data), None), data, None, length=num_steps)
+
+    def body(data, index):
+        stepped = mjx.step(model, data)
+        if limit is None:
+            return stepped, None
+        keep = index < limit
+        return stepped.replace(**{field: jnp.where(keep, getattr(stepped, field), getattr(data, field))
+                                  for field in ("qpos", "qvel", "qacc_warmstart")}), None
+
+    data, _ = jax.lax.scan(body, data, jnp.arange(num_steps))
     return data.qpos, data.qvel, data.qacc_warmstart
 
 
@@ -523,11 +536,15 @@ def _advance(flight: Flight, config: PhysicsConfig) -> tuple[Flight, Checked]:
     num_free, num_static = flight.scene.free_half_size.shape[1], flight.scene.static_half_size.shape[1]
     _, base = scene_model(num_free, num_static, config)
 
+    segment = config.segment_steps
+    ragged = config.num_steps % segment != 0  # the last segment is cut short at num_steps
+
     def one(scene, qpos, qvel, warmstart, steps):
-        qpos, qvel, warmstart = _settle(_scene_model(base, scene), qpos, qvel, warmstart, config.segment_steps)
-        steps = steps + config.segment_steps
+        limit = config.num_steps - steps if ragged else None
+        qpos, qvel, warmstart = _settle(_scene_model(base, scene), qpos, qvel, warmstart, segment, limit)
+        steps = jnp.minimum(steps + segment, config.num_steps)
         stable = _judge(scene, qpos, config).stable
-        rest = _at_rest(scene, qvel, config) & (steps * config.timestep >= config.rest_after - 1e-9)
+        rest = _at_rest(scene, qvel, config) & (steps >= config.rest_steps)
         finished = (steps >= config.num_steps) | (config.early_exit & (~stable | rest))
         return Flight(scene, qpos, qvel, warmstart, steps), Checked(finished, stable)
 
@@ -920,8 +937,9 @@ class Labeller:
             if not np.any(slot >= 0):
                 break
             flight, checked = self._advance[free_bodies](flight)
-            finished = _gather(checked.finished) & (slot >= 0)
-            stable[slot[finished]] = _gather(checked.stable)[finished]
+            flags = _gather(checked.finished.astype(jnp.int8) * 2 + checked.stable)  # one transfer for both
+            finished = (flags >= 2) & (slot >= 0)
+            stable[slot[finished]] = (flags[finished] % 2).astype(bool)
             slot[finished] = -1
         return stable.reshape(len(pair), draws)
 

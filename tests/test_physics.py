@@ -48,7 +48,7 @@ ENV = EnvConfig(
     buffer_size=1,
 )
 # Small local scenes, floor cells simulated too: a brick grid has at most 7 x 9 = 63 cells to
-# simulate, so with K = 2 and 64 rollouts a call every chunk is 32 cells (one compiled shape).
+# simulate, so with K = 2 its rollouts stream through one batch width of 64 slots (one compiled shape).
 # The shortcuts are off here, so the hand scenes go through MJX; they have tests of their own.
 CONFIG = PhysicsConfig(
     max_free=3, max_static=2, settle_time=0.4, num_draws=2, skip_floor=False, skip_solid=False,
@@ -306,11 +306,49 @@ def test_a_narrow_batch_streams_the_rollouts_to_the_same_labels(tower, tower_lab
     their slots mid-batch, and every verdict is the one the wide batch gave."""
     narrow = Labeller(ENV, dataclasses.replace(CONFIG, max_rollouts_per_call=16), NOISY)
     calls = counting_segments(narrow, CONFIG.max_free)
+    refills, merge = [], narrow._merge
+    narrow._merge = lambda flight, fresh, refill: refills.append(int(np.sum(refill))) or merge(flight, fresh, refill)
     labels = label_one(narrow, KEY, tower)
+    assert any(0 < count < 16 for count in refills), refills  # some slots refilled while others ran on
     np.testing.assert_array_equal(np.asarray(labels.probability), np.asarray(tower_labels.probability))
     rollouts = int(np.asarray(labels.simulated).sum()) * CONFIG.num_draws
     whole_length = -(-rollouts // 16) * (CONFIG.num_steps // CONFIG.segment_steps)
     assert rollouts > 64 and len(calls) < 0.75 * whole_length, (len(calls), whole_length)
+
+
+def test_a_rollout_in_segments_ends_where_one_whole_rollout_does(tower):
+    """Segments carry position, velocity and the solver's warm start: four segments (the last one cut
+    short at the settle time) end where `simulate` (the judge's single scan) does, toppling boxes too."""
+    config = dataclasses.replace(CONFIG, settle_time=0.3, check_every=0.08)  # 75 steps: 20 + 20 + 20 + 15
+    assert (config.num_steps, config.segment_steps) == (75, 20)
+    cells = np.array([[0, 0], [6, 8], [3, 4], [2, 2]])  # centre past the tower's edge (2), inside it (2)
+    noise = labeller_noise(KEY, 0, cells)
+    scenes = []
+    for (x, y), dx, dy, yaw in zip(cells, noise.dx[:, 0], noise.dy[:, 0], noise.yaw[:, 0]):
+        resting = geometry.resting_height(tower.heightmap, jnp.asarray(BRICK_DIMS), ENV)[x, y]
+        corner = jnp.asarray([x, y, resting])
+        scenes.append(physics.local_scene(tower, corner, jnp.asarray(BRICK_DIMS), jnp.float32(BRICK_MASS),
+                                          Noise(dx, dy, yaw), ENV, config))
+    scenes = stack(scenes)
+    whole = jax.jit(jax.vmap(lambda scene: physics.simulate(scene, config)))(scenes)
+    zeros = jnp.zeros((len(cells), 6 * config.max_free))
+    flight = physics.Flight(scenes, jax.vmap(physics._initial_qpos)(scenes), zeros, zeros,
+                            jnp.zeros(len(cells), jnp.int32))
+    advance = jax.jit(functools.partial(physics._advance, config=config))
+    for _ in range(4):
+        flight, checked = advance(flight)
+    assert np.all(np.asarray(flight.steps) == 75) and np.all(np.asarray(checked.finished))
+    position = np.asarray(flight.qpos).reshape(len(cells), -1, 7)[..., :3] / physics.INCH
+    np.testing.assert_allclose(position, np.asarray(whole.position), atol=1e-3)
+    np.testing.assert_array_equal(np.asarray(checked.stable), np.asarray(whole.stable))
+    assert np.asarray(whole.stable).any() and not np.asarray(whole.stable).all()
+
+
+def test_segment_and_rest_steps_round_to_whole_steps():
+    assert (PhysicsConfig(settle_time=0.25).num_steps, PhysicsConfig(settle_time=0.25).segment_steps) == (62, 25)
+    assert PhysicsConfig(timestep=0.005).rest_steps == 40  # 0.2 / 0.005 in float is 39.99...
+    assert PhysicsConfig(early_exit=False).segment_steps == PhysicsConfig().num_steps
+    assert PhysicsConfig(check_every=5.0).segment_steps == PhysicsConfig().num_steps
 
 
 def test_brick_centred_on_a_narrow_tower_is_stable_though_the_support_rule_rejects_it(tower):
@@ -569,8 +607,7 @@ def test_brick_centred_on_a_solid_tower_is_decided_stable_and_the_c_reference_ag
         ("num_draws", "4"),
         ("max_free", True),
         ("free_tiers", (9,)),
-        ("check_every", 0.03),  # not a whole number of 4 ms steps
-        ("check_every", 0.2),  # does not divide the default 0.5 s
+        ("check_every", 0.0),
         ("rest_speed", -1.0),
         ("early_exit", 1),
     ],
@@ -700,6 +737,7 @@ def test_a_new_number_of_pairs_reuses_the_compiled_labeller():
     pair = np.array([0, 1, 2, 2], np.int32)
     flat = np.array([6 * 16 + 6, 3 * 16 + 3, 8 * 16 + 2, 0], np.int32)  # on the towers' edges, the floor
     results, caches = [], []
+    segments_before = labeller._advance[2]._cache_size()  # shared by labellers of this config: other tests'
     for count in (3, 4, 5):
         states = stack((scenes * 2)[:count])
         dims, masses = jnp.asarray([BRICK_DIMS] * count), jnp.full(count, BRICK_MASS)
@@ -708,8 +746,9 @@ def test_a_new_number_of_pairs_reuses_the_compiled_labeller():
         results.append(labeller.rollout_cells(KEY, states, dims, masses, pair, flat))
         caches.append((labeller._plan._cache_size(), labeller._fresh[2]._cache_size(),
                        labeller._advance[2]._cache_size()))
-    # The MJX segment is shared by every labeller of this config (another test may have compiled it).
-    assert caches[0][2] >= 1 and all(entry == (*entry[:2], caches[0][2]) for entry in caches), caches
+    # The MJX segment is shared by every labeller of this config (another test may have compiled this
+    # width): at most one compilation, and none after the first call.
+    assert caches[0][2] - segments_before <= 1 and all(entry[2] == caches[0][2] for entry in caches), caches
     assert [entry[:2] for entry in caches] == [(1, 1), (1, 1), (2, 2)], caches
     np.testing.assert_array_equal(results[0], results[1])
     np.testing.assert_array_equal(results[0], results[2])
