@@ -790,12 +790,13 @@ class Labels(NamedTuple):
 
 
 class Labeller:
-    """Labels every cell of many (state, oriented box) pairs: the MJX rollouts compile once per scene
-    size and chunk shape (`_bucket`: at most 4), whatever the number of pairs; the cheap plan and scene
-    selection compile once per pair-count bucket (a power of two) too.
+    """Labels every cell of many (state, oriented box) pairs: the MJX segments compile once per scene
+    size and batch width (`_bucket`: at most 4), whatever the number of pairs or draws, and are shared
+    by every labeller of one physics setting; the cheap plan and scene selection compile once per
+    pair-count bucket (a power of two) too.
 
     Rollouts are sharded over `devices` (default: every visible device, on every host after
-    `jax.distributed.initialize()`): each batch of cells is split evenly along a one-axis `Mesh`, the
+    `jax.distributed.initialize()`): each batch of rollouts is split evenly along a one-axis `Mesh`, the
     states are replicated, and results come back in order. A rollout's noise depends only on
     (key, pair, cell), so labels are identical on any number of devices.
     """
@@ -872,7 +873,8 @@ class Labeller:
     def rollout_cells(
         self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array, pair: np.ndarray, cell: np.ndarray
     ) -> np.ndarray:
-        """Simulate the given (pair index, flat cell) list: (M,) each -> (M, K) bool stable, in chunks."""
+        """Simulate the given (pair index, flat cell) list: (M,) each -> (M, K) bool stable, streamed
+        through a batch of at most `max_rollouts_per_call` slots per scene size."""
         pair, cell = np.asarray(pair, np.int32), np.asarray(cell, np.int32)
         count = _check_pairs(states, dims, masses)
         if len(pair) != len(cell) or (len(pair) and not (0 <= pair.min() and pair.max() < count)):
