@@ -801,6 +801,8 @@ class Labeller:
     (key, pair, cell), so labels are identical on any number of devices.
     """
 
+    min_narrow_width = 256  # slots: the tail of a stream narrows no further (see `_rollout_chunks`)
+
     def __init__(
         self,
         env_config: EnvConfig,
@@ -837,6 +839,7 @@ class Labeller:
         }
         self._advance = {size: _compiled_advance(sized[size], cells) for size in sized}
         self._merge = jax.jit(_merge, out_shardings=cells, donate_argnums=0)
+        self._take = jax.jit(lambda flight, index: jax.tree.map(lambda leaf: leaf[index], flight), out_shardings=cells)
         self._free_needed = jax.jit(
             lambda states, dims, pair, cell: jax.vmap(
                 lambda p, c: _free_needed(jax.tree.map(lambda leaf: leaf[p], states), dims[p], c, env_config, config)
@@ -910,8 +913,10 @@ class Labeller:
         the devices (the `_bucket` shape of M x K if fewer), a segment of `segment_steps` at a time:
         after each, the finished ones leave and waiting ones take their slots. A rollout's steps are
         the same wherever it runs, so only the early exit (a PhysicsConfig switch) changes a verdict.
-        The batch keeps its width to the end (a narrower one would be another MJX compilation): the
-        last rollouts cost at most one whole-length batch.
+        Once none wait and at most a quarter of the slots are busy, those rollouts move to the
+        narrowest `_bucket` width that holds them (another MJX compilation per width, at most three),
+        though never below `min_narrow_width` slots: a GPU runs a batch that narrow in about the time
+        of its dispatch.
         """
         draws = self.config.num_draws
         total = len(pair) * draws
@@ -936,14 +941,28 @@ class Labeller:
                 fresh = self._fresh[free_bodies](key, states, dims, masses, *(
                     self._put(part, self._cells_sharding) for part in (pair_slot, cell_slot, draw_slot)), params)
                 flight = fresh if flight is None else self._merge(flight, fresh, self._put(refill, self._cells_sharding))
-            if not np.any(slot >= 0):
+            busy = np.nonzero(slot >= 0)[0]
+            if not len(busy):
                 break
+            narrower = [w for w in self._widths() if len(busy) <= w <= width // 4 and w >= self.min_narrow_width]
+            if waiting == total and narrower:
+                # The tail, none waiting: the busy rollouts move to the narrowest batch that holds them.
+                narrower = narrower[0]
+                index = np.resize(busy, narrower)  # padded with repeats of busy ones, marked empty
+                flight = self._take(flight, self._put(index.astype(np.int32), self._cells_sharding))
+                slot = np.where(np.arange(narrower) < len(busy), slot[index], -1)
+                width = narrower
             flight, checked = self._advance[free_bodies](flight)
             flags = _gather(checked.finished.astype(jnp.int8) * 2 + checked.stable)  # one transfer for both
             finished = (flags >= 2) & (slot >= 0)
             stable[slot[finished]] = (flags[finished] % 2).astype(bool)
             slot[finished] = -1
         return stable.reshape(len(pair), draws)
+
+    def _widths(self) -> list[int]:
+        """Every batch width `_width` gives, ascending."""
+        chunk = self.config.max_rollouts_per_call
+        return sorted({self._width(max(1, chunk >> (2 * k))) for k in range(4)})
 
     def _width(self, size: int) -> int:
         """The batch width for `size` rollouts: its `_bucket` shape, a multiple of the device count."""

@@ -303,13 +303,18 @@ def test_rollouts_at_rest_stop_at_rest_after():
 
 def test_a_narrow_batch_streams_the_rollouts_to_the_same_labels(tower, tower_labels):
     """The tower's rollouts through 16 slots instead of 64: finished ones leave early, waiting ones take
-    their slots mid-batch, and every verdict is the one the wide batch gave."""
+    their slots mid-batch, the last few move to a batch of 4, and every verdict is the one the wide
+    batch gave."""
     narrow = Labeller(ENV, dataclasses.replace(CONFIG, max_rollouts_per_call=16), NOISY)
+    narrow.min_narrow_width = 4  # on a GPU the tail narrows to 256 slots at the least
     calls = counting_segments(narrow, CONFIG.max_free)
     refills, merge = [], narrow._merge
     narrow._merge = lambda flight, fresh, refill: refills.append(int(np.sum(refill))) or merge(flight, fresh, refill)
+    narrowed, take = [], narrow._take
+    narrow._take = lambda flight, index: narrowed.append(len(index)) or take(flight, index)
     labels = label_one(narrow, KEY, tower)
     assert any(0 < count < 16 for count in refills), refills  # some slots refilled while others ran on
+    assert narrowed == [4], narrowed
     np.testing.assert_array_equal(np.asarray(labels.probability), np.asarray(tower_labels.probability))
     rollouts = int(np.asarray(labels.simulated).sum()) * CONFIG.num_draws
     whole_length = -(-rollouts // 16) * (CONFIG.num_steps // CONFIG.segment_steps)
