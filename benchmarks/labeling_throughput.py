@@ -11,8 +11,8 @@ feasible cells/s end to end over C's. The labeller stops each rollout once its v
 (`PhysicsConfig.early_exit`) and streams the rest through the freed batch slots; the C pool runs every
 rollout its whole settle time, as the reference does, and `--compare-whole-length` times MJX that way
 too. Each timed call runs `--batches` chunks of rollouts (a stream, not one batch). Compile time is
-measured apart (first call) from run time (second call). The JSON is rewritten after every fill
-level, so a run cut short keeps what it measured.
+measured apart (first call) from run time (second call). The JSON is rewritten after every row,
+so a run cut short keeps what it measured.
 
     python benchmarks/labeling_throughput.py --out benchmarks/results/labeling.json
 """
@@ -187,6 +187,8 @@ def main(argv=None) -> int:
                        "simulated_fraction_of_feasible": simulated / max(1, feasible_cells),
                        "stable_fraction_simulated": float(np.mean(stable))}
                 rows.append(row)
+                if args.out:  # after every row: a run cut short by a time limit keeps what it measured
+                    atomic_write_json(args.out, report)
                 print(f"fill {level:2d} batch {chunk:6d} K={draws} {'early exit' if early_exit else 'whole length'}: "
                       f"{row['cells_per_s']:10.0f} cells/s {row['feasible_cells_per_s']:9.0f} feasible/s "
                       f"{simulated_per_s:9.0f} simulated/s {rollouts_per_s:9.0f} rollouts/s "

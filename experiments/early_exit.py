@@ -66,6 +66,36 @@ def early_verdict(stable, speed, spin, check_steps, rest_speed, rest_spin, rest_
     return stable[np.arange(len(stable)), first], first + 1
 
 
+def summarize(watched: dict, config: physics.PhysicsConfig, check_steps: np.ndarray, fill_levels) -> dict:
+    """The report on the rollouts watched so far: every rule of the grid against the whole-length verdict."""
+    check_times = config.timestep * check_steps
+    stable, speed, spin, size = (np.concatenate(watched[field]) for field in ("stable", "speed", "spin", "size"))
+    full = stable[:, -1]
+    checks = len(check_times)
+    rules = []
+    for rest_speed, rest_spin, rest_after in itertools.product(SPEEDS, SPINS, AFTERS):
+        rest_steps = dataclasses.replace(config, rest_after=rest_after).rest_steps
+        verdict, used = early_verdict(stable, speed, spin, check_steps, rest_speed, rest_spin, rest_steps)
+        rules.append({"rest_speed": rest_speed, "rest_spin": rest_spin, "rest_after": rest_after,
+                      "changed": int(np.sum(verdict != full)),
+                      "stable_made_unstable": int(np.sum(full & ~verdict)),
+                      "unstable_made_stable": int(np.sum(~full & verdict)),
+                      "mean_checks": float(used.mean()), "step_saving": checks / float(used.mean())})
+    default = early_verdict(stable, speed, spin, check_steps, config.rest_speed, config.rest_spin, config.rest_steps)
+    # A verdict of unstable that would later turn stable again: what the move/turn exit alone changes.
+    unstable_then_stable = int(np.sum(~stable[:, :-1].all(1) & full))
+    report = {
+        "device": jax.devices()[0].device_kind, "physics_config": dataclasses.asdict(config),
+        "fill_levels": list(fill_levels), "rollouts": int(len(full)), "stable_fraction": float(full.mean()),
+        "rollouts_by_scene_size": {str(s): int(np.sum(size == s)) for s in config.scene_sizes},
+        "check_times_s": check_times.tolist(), "unstable_at_a_check_then_stable_at_the_end": unstable_then_stable,
+        "default_rule": {"changed": int(np.sum(default[0] != full)), "mean_checks": float(default[1].mean()),
+                         "step_saving": checks / float(default[1].mean())},
+        "rules": rules,
+    }
+    return report
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=8, help="episodes per planner")
@@ -98,7 +128,6 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.seed)
     segments = -(-config.num_steps // config.segment_steps)
     check_steps = np.minimum(config.segment_steps * np.arange(1, segments + 1), config.num_steps)
-    check_times = config.timestep * check_steps
     watched = {"stable": [], "speed": [], "spin": [], "size": []}
     start = time.perf_counter()
     for index, size in enumerate(config.scene_sizes):
@@ -119,32 +148,12 @@ def main(argv=None) -> int:
         watched["size"].append(np.full(len(item_pair), size))
         print(f"scene size {size}: {len(item_pair)} rollouts, {100 * stable[real, -1].mean():.1f} % stable at "
               f"the end ({time.perf_counter() - start:.0f} s so far)", flush=True)
-    stable, speed, spin, size = (np.concatenate(watched[field]) for field in ("stable", "speed", "spin", "size"))
-    full = stable[:, -1]
-    checks = len(check_times)
-    rules = []
-    for rest_speed, rest_spin, rest_after in itertools.product(SPEEDS, SPINS, AFTERS):
-        rest_steps = dataclasses.replace(config, rest_after=rest_after).rest_steps
-        verdict, used = early_verdict(stable, speed, spin, check_steps, rest_speed, rest_spin, rest_steps)
-        rules.append({"rest_speed": rest_speed, "rest_spin": rest_spin, "rest_after": rest_after,
-                      "changed": int(np.sum(verdict != full)),
-                      "stable_made_unstable": int(np.sum(full & ~verdict)),
-                      "unstable_made_stable": int(np.sum(~full & verdict)),
-                      "mean_checks": float(used.mean()), "step_saving": checks / float(used.mean())})
-    default = early_verdict(stable, speed, spin, check_steps, config.rest_speed, config.rest_spin, config.rest_steps)
-    # A verdict of unstable that would later turn stable again: what the move/turn exit alone changes.
-    unstable_then_stable = int(np.sum(~stable[:, :-1].all(1) & full))
-    report = {
-        "device": jax.devices()[0].device_kind, "physics_config": dataclasses.asdict(config),
-        "fill_levels": args.fill_levels, "rollouts": int(len(full)), "stable_fraction": float(full.mean()),
-        "rollouts_by_scene_size": {str(s): int(np.sum(size == s)) for s in config.scene_sizes},
-        "check_times_s": check_times.tolist(), "unstable_at_a_check_then_stable_at_the_end": unstable_then_stable,
-        "default_rule": {"changed": int(np.sum(default[0] != full)), "mean_checks": float(default[1].mean()),
-                         "step_saving": checks / float(default[1].mean())},
-        "rules": rules,
-    }
-    print(f"{len(full)} rollouts ({100 * full.mean():.1f} % stable); unstable at a check, stable at the end: "
-          f"{unstable_then_stable}")
+        if args.out:  # after every scene size: a run cut short keeps the rollouts watched so far
+            atomic_write_json(args.out, summarize(watched, config, check_steps, args.fill_levels))
+    report = summarize(watched, config, check_steps, args.fill_levels)
+    rules = report["rules"]
+    print(f"{report['rollouts']} rollouts ({100 * report['stable_fraction']:.1f} % stable); unstable at a check, "
+          f"stable at the end: {report['unstable_at_a_check_then_stable_at_the_end']}")
     print(f"default rule (speed {config.rest_speed} in/s, spin {config.rest_spin} deg/s, after {config.rest_after} s): "
           f"{report['default_rule']['changed']} verdicts changed, {report['default_rule']['step_saving']:.2f}x fewer steps")
     safe = [rule for rule in rules if rule["changed"] == 0]
