@@ -9,6 +9,8 @@ What is simulated (the design that makes MJX fast, see README "Physics"):
   * absent: every other box;
   * not simulated at all: cells that leave the pallet or the height limit (label 0), and, when
     `skip_floor`, cells whose box rests on the floor (label 1: nothing under it can give way).
+The labeller's rollouts stop once their verdict is settled (`PhysicsConfig.early_exit`) and stream
+through a batch of fixed width (`Labeller._rollout_chunks`); the environment's judge settles the whole time.
 The C reference (`reference_stability`) simulates every box free, with the same noise draws.
 
 Units: the environment's inches (and degrees) outside, SI (m, kg, s) inside the MuJoCo models.
