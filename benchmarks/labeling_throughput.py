@@ -113,7 +113,7 @@ def main(argv=None) -> int:
     parser.add_argument("--compare-whole-length", action="store_true",
                         help="also time K = 1 at the largest chunk with early_exit off (every rollout its whole settle time)")
     parser.add_argument("--skip-reference", action="store_true", help="no C MuJoCo pool")
-    parser.add_argument("--out", default=None, help="JSON, rewritten after every fill level")
+    parser.add_argument("--out", default=None, help="JSON, rewritten after every row")
     args = parser.parse_args(argv)
     if args.batches < 1 or args.pairs < 1 or min(args.chunks) < 1 or min(args.draws) < 1:
         raise SystemExit("--batches, --pairs, --chunks and --draws must be >= 1")

@@ -773,6 +773,12 @@ def _compiled_advance(config: PhysicsConfig, sharding: jax.sharding.NamedShardin
     return _advance_program(dataclasses.replace(config, **unread), sharding)
 
 
+@jax.jit
+def _pack_checked(checked: Checked) -> jax.Array:
+    """(B,) int8: 2 x finished + stable, so a segment's verdicts come to the host in one transfer."""
+    return checked.finished.astype(jnp.int8) * 2 + checked.stable
+
+
 def _merge(flight: Flight, fresh: Flight, refill: jax.Array) -> Flight:
     """The fresh rollouts in the slots where refill (B,) is set, the flight's elsewhere."""
     return jax.tree.map(lambda old, new: jnp.where(refill.reshape((-1,) + (1,) * (old.ndim - 1)), new, old), flight, fresh)
@@ -955,7 +961,7 @@ class Labeller:
                 slot = np.where(np.arange(narrower) < len(busy), slot[index], -1)
                 width = narrower
             flight, checked = self._advance[free_bodies](flight)
-            flags = _gather(checked.finished.astype(jnp.int8) * 2 + checked.stable)  # one transfer for both
+            flags = _gather(_pack_checked(checked))  # one transfer for both
             finished = (flags >= 2) & (slot >= 0)
             stable[slot[finished]] = (flags[finished] % 2).astype(bool)
             slot[finished] = -1
@@ -1005,13 +1011,12 @@ def _bucket(size: int, chunk: int) -> int:
     return padded
 
 
-def _chunks(pair: np.ndarray, cell: np.ndarray, chunk: int, multiple: int = 1):
+def _chunks(pair: np.ndarray, cell: np.ndarray, chunk: int):
     """Yield (size, pair chunk, cell chunk): consecutive pieces of at most `chunk` entries, each padded
-    with zeros to its `_bucket` shape rounded up to a multiple of `multiple` (an even split over the
-    devices); the first `size` entries are real."""
+    with zeros to its `_bucket` shape; the first `size` entries are real."""
     for begin in range(0, len(pair), chunk):
         size = min(chunk, len(pair) - begin)
-        padded = -(-_bucket(size, chunk) // multiple) * multiple
+        padded = _bucket(size, chunk)
         pair_chunk, cell_chunk = np.zeros((2, padded), np.int32)
         pair_chunk[:size], cell_chunk[:size] = pair[begin : begin + size], cell[begin : begin + size]
         yield size, pair_chunk, cell_chunk
