@@ -146,7 +146,11 @@ def main(argv=None) -> int:
         )(chosen.heightmap, dims))
         feasible_cells = int(feasible.sum())
         for chunk in args.chunks:
-            for draws, early_exit in [(d, True) for d in args.draws] + [(1, False)] * args.compare_whole_length:
+            # K = 1 early exit, then the same cells whole length, then the other K: a call cut short
+            # by a time limit keeps the same-card comparison.
+            runs = ([(1, True)] * (1 in args.draws) + [(1, False)] * args.compare_whole_length
+                    + [(d, True) for d in args.draws if d != 1])
+            for draws, early_exit in runs:
                 if (draws > 1 or not early_exit) and chunk != max(args.chunks):
                     continue
                 config = dataclasses.replace(base, num_draws=draws, max_rollouts_per_call=chunk, early_exit=early_exit)

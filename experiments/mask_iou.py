@@ -12,7 +12,8 @@ against two kinds of labels:
     draw (exact in distribution as K grows; a fixed key makes it repeatable).
 Reported per mask, label kind and source policy (and over all): IoU, precision, recall, false-stable
 rate (FP / (FP + TN)); for the learned probability, its calibration (ECE, reliability curve) against
-the soft probability. A picture sets heightmap, physics probability, support mask and learned mask
+the soft probability; the label-noise ceiling (`palletjax.label_noise`): what a mask that knew every
+cell's true probability would score against these labels, the bound on every IoU here. A picture sets heightmap, physics probability, support mask and learned mask
 side by side for a few samples.
 
     python experiments/mask_iou.py --data data/dbl data/hm data/random --run runs/mask0 \\
@@ -29,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from palletjax import dataset, geometry, mask_model
+from palletjax import dataset, geometry, label_noise, mask_model
 from palletjax.io import atomic_write_json
 from palletjax.types import EnvConfig
 
@@ -183,6 +184,12 @@ def main(argv: list[str] | None = None) -> int:
     # The learned mask's operating points: a higher threshold trades recall for fewer false-stable cells.
     sweep = {f"{value:g}": {label: classification((probability_learned >= value) & geometric, labels[label], geometric)
                             for label in LABELS} for value in args.sweep}
+    # What an oracle knowing each cell's true probability would score against these labels: every
+    # IoU above is bounded by it (`label_noise`).
+    draws_per_cell = np.broadcast_to(samples.num_draws[:, None, None], geometric.shape)
+    ceiling = {group: label_noise.label_ceiling(samples.probability[geometric & rows[:, None, None]],
+                                                draws_per_cell[geometric & rows[:, None, None]])
+               for group, rows in groups.items() if np.any(geometric & rows[:, None, None]) and min(draws) >= 2}
     calibration = mask_model.finalize_metrics(mask_model.metric_counts(
         jnp.asarray(probability_learned), jnp.asarray(samples.probability), jnp.asarray(geometric)))
 
@@ -195,11 +202,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{label:12s} {mask:8s} {m['iou']:7.4f} {m['precision']:7.4f} {m['recall']:7.4f} "
                   f"{m['false_stable_rate']:13.4f}")
     print(f"learned calibration: ECE {calibration['ece']:.4f}")
+    c = ceiling.get("all")
+    if c is None:
+        print(f"label-noise ceiling: needs K >= 2 draws on every cell, the labels have K = {draws}")
+    else:
+        print(f"label-noise ceiling (an oracle of the true probability, denoised labels): IoU {c['observed']['iou']:.4f}, "
+              f"false-stable {c['observed']['false_stable_rate']:.4f}; against fresh labels of "
+              + ", ".join(f"K = {k}: {v['iou']:.4f}" for k, v in c["fresh"].items()))
     for value, scores in sweep.items():
         m = scores["denoised"]
         print(f"learned at threshold {value}: denoised IoU {m['iou']:.4f}, false-stable {m['false_stable_rate']:.4f}")
     report = {
-        "table": table, "threshold_sweep": sweep, "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
+        "table": table, "threshold_sweep": sweep, "label_ceiling": ceiling, "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
         "samples": len(samples), "excluded_as_seen": excluded, "geometric_cells": int(geometric.sum()), "num_draws": draws,
         "split": args.split, "validation_fraction": fraction, "threshold": args.threshold,
         "data": [os.path.abspath(d) for d in args.data], "run": os.path.abspath(args.run),

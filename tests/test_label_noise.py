@@ -1,0 +1,70 @@
+"""The label-noise ceiling: the oracle's expected score against K-draw labels, on populations whose
+true probabilities are known, so the exact answer can be written down."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from palletjax import label_noise
+
+
+def _stable_label(p: float, draws: int) -> float:
+    """P(k / K >= 0.5) for k ~ Binomial(K, p)."""
+    return sum(math.comb(draws, k) * p**k * (1 - p) ** (draws - k) for k in range(math.ceil(draws / 2), draws + 1))
+
+
+def test_ceiling_matches_the_exact_oracle_score_on_a_known_population():
+    """True p in {0.02, 0.6, 0.98} (30 / 20 / 50 %): the oracle says stable on the 0.6 and 0.98 cells.
+    Against K = 16 labels it loses the 0.6 cells labelled unstable and the 0.02 cells labelled stable."""
+    rng = np.random.default_rng(0)
+    cells, draws = 40_000, 16
+    truth = rng.choice([0.02, 0.6, 0.98], size=cells, p=[0.3, 0.2, 0.5])
+    k = rng.binomial(draws, truth)
+    result = label_noise.label_ceiling(k / draws, np.full(cells, draws))
+
+    low, mid, high = _stable_label(0.02, draws), _stable_label(0.6, draws), _stable_label(0.98, draws)
+    tp = 0.2 * mid + 0.5 * high
+    fp = 0.2 * (1 - mid) + 0.5 * (1 - high)
+    fn = 0.3 * low
+    assert result["observed"]["iou"] == pytest.approx(tp / (tp + fp + fn), abs=0.006)
+    assert result["fresh"]["16"]["iou"] == pytest.approx(tp / (tp + fp + fn), abs=0.006)
+    # One fresh draw: the paper's single-draw labels.
+    tp1, fp1, fn1 = 0.2 * 0.6 + 0.5 * 0.98, 0.2 * 0.4 + 0.5 * 0.02, 0.3 * 0.02
+    assert result["fresh"]["1"]["iou"] == pytest.approx(tp1 / (tp1 + fp1 + fn1), abs=0.01)
+    # More draws per label: the oracle's score rises towards 1.
+    assert result["fresh"]["1"]["iou"] < result["fresh"]["16"]["iou"] < result["fresh"]["256"]["iou"] <= 1.0
+    assert result["fresh"]["256"]["iou"] > 0.99
+    assert result["ambiguous_fraction"] == pytest.approx(0.2, abs=0.03)
+
+
+def test_ceiling_is_one_when_no_cell_is_ambiguous():
+    """Every cell certain (p of 0 or 1): the labels are exact and the oracle matches them."""
+    probability = np.array([0.0] * 300 + [1.0] * 700)
+    result = label_noise.label_ceiling(probability, np.full(1000, 16))
+    assert result["observed"]["iou"] == pytest.approx(1.0, abs=1e-6)
+    assert result["observed"]["false_stable_rate"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_ceiling_handles_mixed_draw_counts():
+    """Cells with K = 8 and K = 32 from one population: one prior, each cell its own likelihood."""
+    rng = np.random.default_rng(1)
+    truth = rng.choice([0.05, 0.95], size=6000)
+    draws = rng.choice([8, 32], size=6000)
+    k = rng.binomial(draws, truth)
+    result = label_noise.label_ceiling(k / draws, draws)
+    assert result["draws"] == [8, 32]
+    # Labels of p = 0.95 at K = 8 are unstable with P(k <= 3) ~ 4e-4: near-perfect.
+    assert result["observed"]["iou"] > 0.995
+
+
+@pytest.mark.parametrize("probability, draws, field", [
+    (np.array([0.5, 1.0]), np.array([1, 1]), "draws"),
+    (np.array([0.5, 1.5]), np.array([16, 16]), "probability"),
+    (np.array([0.5]), np.array([16, 16]), "probability"),
+])
+def test_ceiling_rejects_bad_input(probability, draws, field):
+    with pytest.raises(ValueError, match=field):
+        label_noise.label_ceiling(probability, draws)
