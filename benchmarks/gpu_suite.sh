@@ -20,6 +20,9 @@
 #       folders, scores, pictures, training metrics; no checkpoints). The steps apart, on any
 #       machine, with both folders side by side in one OUT (held-out samples seen in training are
 #       dropped there too): python experiments/mask_pipeline.py --out OUT --collect
+#   source .whl/prelude && bash benchmarks/gpu_suite.sh relabel       # issue 4: the 59 held-out samples
+#       relabelled with 16 fresh draws (a second, independent labelling) and 48 more pooled with them
+#       (K = 64), into OUT/eval_fresh16 and OUT/eval_fresh64, ~5 min
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh scaling       # issue 5: 1 GPU or all visible
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh env           # issue 2 and 4: env + U-Net, ~4 min
 set -uo pipefail
@@ -54,12 +57,17 @@ for part in "$@"; do
         2>&1 | quiet | grep -v "epoch [0-9]*/" | tail -30
       # orbax keeps each checkpoint in a folder named by its step: left out (a call brings back 16 MiB a file)
       tar -C "$work" --anchored --exclude='./run*/[0-9]*' -cf "$out/mask_pipeline.tar" . && ls -la "$out" ;;
+    relabel)  # the held-out samples in the repo again: 16 fresh draws, then 48 more pooled with those (K = 64)
+      timeout 280 python3 -m palletjax.cli relabel --data experiments/results/mask_h100/eval --out "$out/eval_fresh16" \
+        --draws 16 --seed 1 --json "$out/relabel_fresh16.json" 2>&1 | quiet | tail -3
+      timeout 280 python3 -m palletjax.cli relabel --data "$out/eval_fresh16" --out "$out/eval_fresh64" \
+        --draws 48 --seed 2 --add --json "$out/relabel_fresh64.json" 2>&1 | quiet | tail -3 ;;
     scaling)
       timeout 560 python3 benchmarks/scaling.py --out "$out/scaling_$card.json" 2>&1 | quiet | tail -12 ;;
     env)
       timeout 280 python3 benchmarks/env_throughput.py --out "$out/env_throughput_$card.json" 2>&1 | quiet | tail -10
       timeout 280 python3 benchmarks/mask_model.py --out "$out/mask_model_$card.json" 2>&1 | quiet | tail -16 ;;
     *)
-      echo "unknown part $part (early-exit, labeling, labeling10, labeling50, agreement, mask-train, mask-eval, scaling, env)" >&2; exit 2 ;;
+      echo "unknown part $part (early-exit, labeling, labeling10, labeling50, agreement, mask-train, mask-eval, relabel, scaling, env)" >&2; exit 2 ;;
   esac
 done

@@ -180,6 +180,66 @@ def collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def relabel(args: argparse.Namespace) -> int:
+    """Label a dataset's samples again from their stored states, with fresh draws; resumable shard by shard."""
+    for name, low in (("draws", 1), ("pairs_per_call", 1)):
+        if getattr(args, name) < low:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    import os
+
+    if os.path.abspath(args.data) == os.path.abspath(args.out):
+        raise ValueError("--out must be another folder than --data (a relabelled sample has the same identity)")
+
+    import jax
+    from tqdm import tqdm
+
+    from palletjax import dataset
+    from palletjax.io import atomic_write_json
+    from palletjax.physics import Labeller, PhysicsConfig
+    from palletjax.types import EnvConfig
+
+    source = dataset.Dataset(args.data)
+    if not source.shards:
+        raise ValueError(f"--data {args.data} holds no samples")
+    target = dataset.Dataset(args.out)
+    done = target.hashes()  # checks the output's shards; a rerun skips the shards already written
+    key = dataset.relabel_key(args.seed)
+    start, written, rollouts, summary = time.perf_counter(), 0, 0, []
+    with tqdm(total=len(source), desc="relabel", unit="sample") as bar:
+        for number, entry in enumerate(source.shards):
+            meta = entry.get("meta", {})
+            if "env" not in meta or "physics" not in meta:
+                raise ValueError(f"shard {entry['file']} of {args.data} does not record the env and physics "
+                                 "configs it was collected with (meta 'env', 'physics')")
+            arrays = source.read_shard(entry)
+            if set(arrays["sample_hash"].tolist()) <= done:
+                bar.update(int(entry["num_samples"]))
+                continue
+            env_config = EnvConfig(**{k: tuple(map(tuple, v)) if k == "box_sizes" else
+                                      tuple(v) if isinstance(v, list) else v for k, v in meta["env"].items()})
+            physics = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["physics"].items()}
+            physics_config = PhysicsConfig(**{**physics, "num_draws": args.draws})
+            labeller = Labeller(env_config, physics_config, devices=args.devices)
+            samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
+            relabelled = dataset.relabel(jax.random.fold_in(key, number), samples, labeller, env_config,
+                                         add=args.add, pairs_per_call=args.pairs_per_call, progress=bar.update)
+            rollouts += int(samples.simulated.sum()) * args.draws
+            info = {"from": os.path.abspath(args.data), "shard": entry["file"], "draws": args.draws,
+                    "add": args.add, "seed": args.seed, "device": jax.devices()[0].device_kind}
+            written += target.append(relabelled, env_config, {**meta, "physics": dataclasses.asdict(physics_config),
+                                                              "relabel": info})
+            summary.append(dataset.summarize(relabelled))
+    elapsed = time.perf_counter() - start
+    draws = sorted(set(target.load().num_draws.tolist())) if len(target) else []
+    print(f"relabel {args.data} -> {args.out}: {written} samples written ({len(target)} in {args.out}), "
+          f"K = {draws}, {rollouts} rollouts in {elapsed:.1f} s ({rollouts / max(elapsed, 1e-9):.0f}/s, "
+          f"{jax.devices()[0].device_kind})")
+    if args.json:
+        atomic_write_json(args.json, {"written": written, "samples": len(target), "draws": draws, "rollouts": rollouts,
+                                      "seconds": elapsed, "add": args.add, "seed": args.seed, "shards": summary})
+    return 0
+
+
 def train_mask(args: argparse.Namespace) -> int:
     """Train the U-Net mask on a dataset's train split, early-stopping on validation IoU; resumes from --out."""
     for name, low in (("epochs", 1), ("batch_size", 1), ("patience", 1)):
@@ -268,6 +328,19 @@ def build_parser() -> argparse.ArgumentParser:
                                 help="call jax.distributed.initialize() first: one process per host")
     _add_env_arguments(collect_parser)
     collect_parser.set_defaults(handler=collect)
+
+    relabel_parser = commands.add_parser(
+        "relabel", help="physics-label a dataset's samples again with fresh draws (replacing or pooled with the stored)")
+    relabel_parser.add_argument("--data", required=True, help="dataset folder to read")
+    relabel_parser.add_argument("--out", required=True, help="dataset folder to write (resumed shard by shard)")
+    relabel_parser.add_argument("--draws", type=int, default=16, help="fresh noise draws per cell (default 16)")
+    relabel_parser.add_argument("--add", action="store_true",
+                                help="pool the fresh draws with the stored ones (K + draws) instead of replacing them")
+    relabel_parser.add_argument("--seed", type=int, default=0, help="key of the fresh draws (never collect's)")
+    relabel_parser.add_argument("--pairs-per-call", type=int, default=256, help="samples per labeller call")
+    relabel_parser.add_argument("--devices", type=int, default=None, help="devices to shard rollouts over (default all)")
+    relabel_parser.add_argument("--json", default=None, help="write the summary here")
+    relabel_parser.set_defaults(handler=relabel)
 
     train_mask_parser = commands.add_parser("train-mask", help="train the U-Net stability mask on a dataset")
     train_mask_parser.add_argument("--data", required=True, help="dataset folder written by `collect`")

@@ -583,6 +583,60 @@ def collect(
     return deduplicate(concatenate(parts))
 
 
+# Folded into the relabelling key: its draws never repeat a collection's (which splits the same seed).
+_RELABEL_TAG = 0x5E1AB
+
+
+def relabel_key(seed: int) -> jax.Array:
+    """The PRNG key `relabel` draws its noise from for a seed; independent of `collect`'s for any seed."""
+    return jax.random.fold_in(jax.random.key(seed), _RELABEL_TAG)
+
+
+def relabel(
+    key: jax.Array,
+    samples: Samples,
+    labeller,
+    env_config: EnvConfig,
+    *,
+    add: bool = False,
+    pairs_per_call: int = 256,
+    progress: Callable[[int], None] | None = None,
+) -> Samples:
+    """The samples labelled again from their stored states, with the labeller's K' fresh draws.
+
+    add=False: the fresh labels replace the stored ones (K' draws). add=True: they are pooled with
+    them, the stable fraction over K + K' draws, which needs the labeller to simulate exactly the cells
+    the stored labels did (the same physics shortcuts); a mismatch raises ValueError. Everything but
+    the probability and the draw count is kept. The draws depend on (key, sample, cell) only.
+    """
+    if pairs_per_call < 1:
+        raise ValueError(f"pairs_per_call must be >= 1, got {pairs_per_call}")
+    if len(samples) == 0:
+        return samples
+    states = states_from_samples(samples, env_config)
+    probability, simulated, fresh_draws = [], [], 0
+    for begin in range(0, len(samples), pairs_per_call):
+        index = np.arange(begin, min(begin + pairs_per_call, len(samples)))
+        labels = labeller.label(jax.random.fold_in(key, begin), jax.tree.map(lambda leaf: leaf[index], states),
+                                samples.box_dims[index], samples.box_mass[index])
+        probability.append(np.asarray(labels.probability)), simulated.append(np.asarray(labels.simulated))
+        fresh_draws = int(labels.num_draws)
+        if progress is not None:
+            progress(len(index))
+    fresh, fresh_simulated = np.concatenate(probability), np.concatenate(simulated)
+    if not add:
+        return samples.replace(probability=fresh.astype(np.float32), simulated=fresh_simulated,
+                               num_draws=np.full(len(samples), fresh_draws, np.int32))
+    differ = np.nonzero(np.any(fresh_simulated != samples.simulated, axis=(1, 2)))[0]
+    if len(differ):
+        raise ValueError(f"relabel add=True: the labeller simulates other cells than the stored labels did on "
+                         f"{len(differ)} of {len(samples)} samples (first: {int(differ[0])}); pooled draws need "
+                         "the physics config the samples were collected with")
+    stored = samples.num_draws[:, None, None].astype(np.float64)
+    pooled = (samples.probability * stored + fresh * fresh_draws) / (stored + fresh_draws)
+    return samples.replace(probability=pooled.astype(np.float32), num_draws=samples.num_draws + fresh_draws)
+
+
 def empty_samples(config: EnvConfig) -> Samples:
     """Zero samples with the config's grid and box count."""
     length, width, boxes = config.pallet_length, config.pallet_width, config.num_boxes

@@ -357,9 +357,10 @@ def test_collect_rejects_bad_arguments():
         dataset.collect(jax.random.PRNGKey(0), COLLECT_ENV, COLLECT_POLICY, 1, COLLECT_LABELLER, orientations=(6,))
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)
 def test_collect_command_labels_with_physics(tmp_path, capsys):
-    """The one MJX test: `palletjax collect` on a 12-inch pallet, 3 states, one orientation, K = 2."""
+    """The one MJX test here: `palletjax collect` on a 12-inch pallet, 3 states, one orientation, K = 2,
+    then `palletjax relabel` of what it wrote."""
     jax.config.update("jax_cpu_enable_async_dispatch", False)  # MJX batches on the CPU can deadlock with it
     try:
         argv = ["collect", "--policy", "dbl", "--states", "3", "--out", str(tmp_path / "data"), "--draws", "2",
@@ -382,3 +383,64 @@ def test_collect_command_labels_with_physics(tmp_path, capsys):
     decided = samples.geometric & ~samples.simulated
     assert np.all(np.isin(samples.probability[decided], [0.0, 1.0])) and np.any(samples.probability[decided] == 1.0)
     assert samples.simulated.any()  # some cells did go through MJX
+
+    # `relabel` from the stored states, same physics (read from the shard's meta), fresh draws: once
+    # replacing the labels, once pooled with them under the same seed (so the same fresh draws).
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    try:
+        for name, extra in (("fresh", []), ("pooled", ["--add"])):
+            argv = ["relabel", "--data", str(tmp_path / "data"), "--out", str(tmp_path / name), "--draws", "2",
+                    "--seed", "5", "--json", str(tmp_path / f"{name}.json"), *extra]
+            assert main(argv) == 0
+        assert main(argv) == 0  # a rerun finds every shard written and adds nothing
+    finally:
+        jax.config.update("jax_cpu_enable_async_dispatch", True)
+    assert json.load(open(tmp_path / "pooled.json"))["written"] == 0
+    fresh, pooled = Dataset(str(tmp_path / "fresh")).load(), Dataset(str(tmp_path / "pooled")).load()
+    assert np.all(fresh.num_draws == 2) and np.all(pooled.num_draws == 4)
+    np.testing.assert_array_equal(fresh.simulated, samples.simulated)
+    np.testing.assert_allclose(pooled.probability, (samples.probability + fresh.probability) / 2)
+    assert set(np.unique(pooled.probability).tolist()) <= {0.0, 0.25, 0.5, 0.75, 1.0}
+    meta = Dataset(str(tmp_path / "pooled")).shards[0]["meta"]
+    assert meta["relabel"]["add"] is True and meta["physics"]["num_draws"] == 2 and meta["policy"] == "dbl"
+
+
+class ConstantLabeller:
+    """Stands in for physics.Labeller: every feasible cell simulated and stable in half of K = 2 draws."""
+
+    def __init__(self, inner: FlatSupportLabeller):
+        self.inner = inner
+
+    def label(self, key, states, dims, masses) -> Labels:
+        labels = self.inner.label(key, states, dims, masses)
+        probability = jnp.where(labels.simulated, 0.5, labels.probability)
+        return Labels(probability, probability >= 0.5, labels.simulated, 2)
+
+
+def test_relabel_replaces_or_pools_the_stored_draws(collected):
+    """Replacing: the fresh labels and K' as they are. Pooling: the stable fraction over K + K' draws,
+    on the cells the stored labels simulated; a labeller that simulates other cells is refused."""
+    samples, _ = collected
+    samples = samples.replace(num_draws=np.full(len(samples), 6, np.int32))  # as if K = 6 were stored
+    labeller = ConstantLabeller(COLLECT_LABELLER)
+    fresh = labeller.label(None, dataset.states_from_samples(samples, COLLECT_CONFIG), samples.box_dims,
+                           samples.box_mass)
+    replaced = dataset.relabel(dataset.relabel_key(0), samples, labeller, COLLECT_CONFIG, pairs_per_call=5)
+    np.testing.assert_array_equal(replaced.probability, np.asarray(fresh.probability))
+    assert np.all(replaced.num_draws == 2)
+    np.testing.assert_array_equal(replaced.heightmap, samples.heightmap)
+    np.testing.assert_array_equal(replaced.episode, samples.episode)
+
+    pooled = dataset.relabel(dataset.relabel_key(0), samples, labeller, COLLECT_CONFIG, add=True, pairs_per_call=5)
+    assert np.all(pooled.num_draws == 8)
+    simulated = samples.simulated
+    assert simulated.any() and (~simulated & samples.geometric).any()
+    np.testing.assert_allclose(pooled.probability[simulated], (6 * samples.probability[simulated] + 2 * 0.5) / 8)
+    np.testing.assert_array_equal(pooled.probability[~simulated], samples.probability[~simulated])
+
+    other = samples.replace(simulated=~samples.simulated & samples.geometric)
+    with pytest.raises(ValueError, match="simulates other cells"):
+        dataset.relabel(dataset.relabel_key(0), other, labeller, COLLECT_CONFIG, add=True)
+    with pytest.raises(ValueError, match="pairs_per_call"):
+        dataset.relabel(dataset.relabel_key(0), samples, labeller, COLLECT_CONFIG, pairs_per_call=0)
+    assert not np.array_equal(jax.random.key_data(dataset.relabel_key(3)), jax.random.key_data(jax.random.key(3)))
