@@ -61,7 +61,8 @@ def label_ceiling(probability: np.ndarray, draws: np.ndarray, fresh_draws: tuple
     probability: (C,) float, each feasible cell's stable fraction k / K; draws: (C,) int, its K.
     The oracle says stable where the true p >= threshold; a label is stable where k / K >= threshold.
     Returns {"observed": scores against the given labels, "fresh": {K': scores against labels of K'
-    new draws}, "ambiguous_fraction": prior mass with p in [0.2, 0.8]}; scores are IoU, precision,
+    new draws}, "between_labellings": {K': IoU and cell agreement of two independent labellings of K'
+    draws each}, "ambiguous_fraction": prior mass with p in [0.2, 0.8]}; scores are IoU, precision,
     recall and false-stable rate of the stable class, as `mask_model.finalize_metrics` defines them.
     """
     probability, draws = np.asarray(probability, np.float64).ravel(), np.asarray(draws).ravel()
@@ -92,6 +93,15 @@ def label_ceiling(probability: np.ndarray, draws: np.ndarray, fresh_draws: tuple
         fresh[str(k_draws)] = _scores(
             tp=float(np.sum(total * oracle * stable_label)), fp=float(np.sum(total * oracle * (1 - stable_label))),
             fn=float(np.sum(total * ~oracle * stable_label)), tn=float(np.sum(total * ~oracle * (1 - stable_label))))
-    return {"observed": observed, "fresh": fresh, "cells": int(probability.size),
+    # Two independent labellings of K' draws each, against each other (no oracle): what a second,
+    # fresh labelling of the same cells should measure.
+    between = {}
+    for k_draws in fresh_draws:
+        k = np.arange(k_draws + 1)
+        q = _binomial_pmf(k[:, None], k_draws, grid[None])[k >= threshold * k_draws - 1e-9].sum(axis=0)
+        both, one = float(np.sum(total * q * q)), float(np.sum(total * q * (1 - q)))
+        between[str(k_draws)] = {"iou": both / max(both + 2 * one, 1e-12),
+                                 "agreement": 1.0 - 2 * one / max(float(total.sum()), 1e-12)}
+    return {"observed": observed, "fresh": fresh, "between_labellings": between, "cells": int(probability.size),
             "draws": sorted(set(draws.tolist())), "threshold": threshold,
             "ambiguous_fraction": float(weight[(grid >= 0.2) & (grid <= 0.8)].sum())}

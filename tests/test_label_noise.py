@@ -38,6 +38,13 @@ def test_ceiling_matches_the_exact_oracle_score_on_a_known_population():
     assert result["fresh"]["1"]["iou"] < result["fresh"]["16"]["iou"] < result["fresh"]["256"]["iou"] <= 1.0
     assert result["fresh"]["256"]["iou"] > 0.99
     assert result["ambiguous_fraction"] == pytest.approx(0.2, abs=0.03)
+    # Two independent 16-draw labellings disagree where either flips: on the 0.6 cells 2 q (1 - q).
+    q = {0.02: low, 0.6: mid, 0.98: high}
+    share = {0.02: 0.3, 0.6: 0.2, 0.98: 0.5}
+    both = sum(share[p] * q[p] ** 2 for p in q)
+    one = sum(share[p] * q[p] * (1 - q[p]) for p in q)
+    assert result["between_labellings"]["16"]["iou"] == pytest.approx(both / (both + 2 * one), abs=0.006)
+    assert result["between_labellings"]["16"]["agreement"] == pytest.approx(1 - 2 * one, abs=0.006)
 
 
 def test_ceiling_is_one_when_no_cell_is_ambiguous():
@@ -68,3 +75,46 @@ def test_ceiling_handles_mixed_draw_counts():
 def test_ceiling_rejects_bad_input(probability, draws, field):
     with pytest.raises(ValueError, match=field):
         label_noise.label_ceiling(probability, draws)
+
+
+def test_label_noise_script_measures_two_labellings_and_predicts_them(tmp_path):
+    """Two independent 16-draw labellings of the same samples (true p known): the script matches the
+    samples by identity, measures their agreement, and the ceiling model's prediction lands near it."""
+    import importlib.util
+    import json
+    import os
+
+    from palletjax import dataset
+    from test_mask_model import SCENE_CONFIG, hand_built_scenes
+
+    samples = dataset.deduplicate(hand_built_scenes(48, seed=7))  # a repeated scene would be stored once
+    rng = np.random.default_rng(2)
+    cells = samples.geometric
+    truth = np.where(cells, rng.choice([0.03, 0.4, 0.65, 0.97], size=cells.shape, p=[0.35, 0.08, 0.08, 0.49]), 0.0)
+    first = samples.replace(probability=(rng.binomial(16, truth) / 16).astype(np.float32),
+                            num_draws=np.full(len(samples), 16))
+    second = samples.replace(probability=(rng.binomial(16, truth) / 16).astype(np.float32),
+                             num_draws=np.full(len(samples), 16))
+    pooled = second.replace(probability=((16 * second.probability + rng.binomial(48, truth)) / 64).astype(np.float32),
+                            num_draws=np.full(len(samples), 64))
+    folders = {}
+    for name, part in (("data", first), ("fresh", second.take(np.arange(len(samples))[::-1])), ("pooled", pooled)):
+        folders[name] = str(tmp_path / name)
+        dataset.Dataset(folders[name]).append(part, SCENE_CONFIG)
+
+    spec = importlib.util.spec_from_file_location(
+        "label_noise_script", os.path.join(os.path.dirname(__file__), "..", "experiments", "label_noise.py"))
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    out = str(tmp_path / "label_noise.json")
+    assert script.main(["--data", folders["data"], "--fresh", folders["fresh"], "--pooled", folders["pooled"],
+                        "--out", out]) == 0
+    report = json.load(open(out))
+    a, b = first.probability[cells] >= 0.5, second.probability[cells] >= 0.5  # the fresh folder was reversed
+    assert report["samples"] == len(samples) > 30
+    assert report["measured"]["geometric"]["iou"] == pytest.approx(np.sum(a & b) / np.sum(a | b))
+    predicted = report["predicted"]["data"]["between_labellings"]["16"]
+    assert predicted["iou"] == pytest.approx(report["measured"]["geometric"]["iou"], abs=0.03)
+    assert predicted["agreement"] == pytest.approx(report["measured"]["geometric"]["agreement"], abs=0.02)
+    assert report["pooled"]["draws"] == [64]
+    assert report["pooled"]["ceiling"]["observed"]["iou"] > report["predicted"]["data"]["observed"]["iou"]
