@@ -215,10 +215,15 @@ def relabel(args: argparse.Namespace) -> int:
             if set(arrays["sample_hash"].tolist()) <= done:
                 bar.update(int(entry["num_samples"]))
                 continue
-            env_config = EnvConfig(**{k: tuple(map(tuple, v)) if k == "box_sizes" else
-                                      tuple(v) if isinstance(v, list) else v for k, v in meta["env"].items()})
+            env = {k: tuple(map(tuple, v)) if k == "box_sizes" else tuple(v) if isinstance(v, list) else v
+                   for k, v in meta["env"].items()}
             physics = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["physics"].items()}
-            physics_config = PhysicsConfig(**{**physics, "num_draws": args.draws})
+            try:
+                env_config = EnvConfig(**env)
+                physics_config = PhysicsConfig(**{**physics, "num_draws": args.draws})
+            except TypeError as error:  # a field this version of the configs does not have
+                raise ValueError(f"shard {entry['file']} of {args.data}: its recorded configs do not fit this "
+                                 f"palletjax's EnvConfig and PhysicsConfig ({error})") from error
             labeller = Labeller(env_config, physics_config, devices=args.devices)
             samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
             relabelled = dataset.relabel(jax.random.fold_in(key, number), samples, labeller, env_config,

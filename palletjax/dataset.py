@@ -607,7 +607,8 @@ def relabel(
     add=False: the fresh labels replace the stored ones (K' draws). add=True: they are pooled with
     them, the stable fraction over K + K' draws, which needs the labeller to simulate exactly the cells
     the stored labels did (the same physics shortcuts); a mismatch raises ValueError. Everything but
-    the probability and the draw count is kept. The draws depend on (key, sample, cell) only.
+    the probability and the draw count is kept. The same key and `pairs_per_call` give the same draws
+    (call c of the samples draws from fold_in(key, c * pairs_per_call)).
     """
     if pairs_per_call < 1:
         raise ValueError(f"pairs_per_call must be >= 1, got {pairs_per_call}")

@@ -444,3 +444,20 @@ def test_relabel_replaces_or_pools_the_stored_draws(collected):
     with pytest.raises(ValueError, match="pairs_per_call"):
         dataset.relabel(dataset.relabel_key(0), samples, labeller, COLLECT_CONFIG, pairs_per_call=0)
     assert not np.array_equal(jax.random.key_data(dataset.relabel_key(3)), jax.random.key_data(jax.random.key(3)))
+
+
+def test_relabel_command_rejects_bad_input_before_any_physics(collected, tmp_path, capsys):
+    """Exit code 2 and a message naming the problem: --draws below 1, --out the same folder as --data,
+    an empty dataset, a shard that does not record the configs it was collected with."""
+    samples, _ = collected
+    data = str(tmp_path / "data")
+    Dataset(data).append(samples, COLLECT_CONFIG, {"policy": "random"})  # no 'env' or 'physics' in the meta
+    for argv, message in (
+        (["--data", data, "--out", str(tmp_path / "a"), "--draws", "0"], "--draws must be >= 1"),
+        (["--data", data, "--out", data], "--out must be another folder"),
+        (["--data", str(tmp_path / "none"), "--out", str(tmp_path / "b")], "holds no samples"),
+        (["--data", data, "--out", str(tmp_path / "c")], "does not record the env and physics"),
+    ):
+        assert main(["relabel", *argv]) == 2
+        assert message in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "c" / dataset.INDEX_NAME)
