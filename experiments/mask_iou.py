@@ -184,6 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     # The learned mask's operating points: a higher threshold trades recall for fewer false-stable cells.
     sweep = {f"{value:g}": {label: classification((probability_learned >= value) & geometric, labels[label], geometric)
                             for label in LABELS} for value in args.sweep}
+    sweep_by_source = {group: {f"{value:g}": classification((probability_learned >= value) & geometric,
+                                                            labels["denoised"], geometric & rows[:, None, None])
+                               for value in args.sweep} for group, rows in groups.items() if group != "all"}
     # What an oracle knowing each cell's true probability would score against these labels: every
     # IoU above is bounded by it (`label_noise`).
     draws_per_cell = np.broadcast_to(samples.num_draws[:, None, None], geometric.shape)
@@ -213,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         m = scores["denoised"]
         print(f"learned at threshold {value}: denoised IoU {m['iou']:.4f}, false-stable {m['false_stable_rate']:.4f}")
     report = {
-        "table": table, "threshold_sweep": sweep, "label_ceiling": ceiling, "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
+        "table": table, "threshold_sweep": sweep, "threshold_sweep_by_source": sweep_by_source,
+        "label_ceiling": ceiling, "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
         "samples": len(samples), "excluded_as_seen": excluded, "geometric_cells": int(geometric.sum()), "num_draws": draws,
         "split": args.split, "validation_fraction": fraction, "threshold": args.threshold,
         "data": [os.path.abspath(d) for d in args.data], "run": os.path.abspath(args.run),
