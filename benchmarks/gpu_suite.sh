@@ -21,8 +21,10 @@
 #       machine, with both folders side by side in one OUT (held-out samples seen in training are
 #       dropped there too): python experiments/mask_pipeline.py --out OUT --collect
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh relabel       # issue 4: the 59 held-out samples
-#       relabelled with 16 fresh draws (a second, independent labelling) and 48 more pooled with them
-#       (K = 64), into OUT/eval_fresh16 and OUT/eval_fresh64, ~5 min
+#       relabelled with 16 fresh draws (a second, independent labelling) and 32 more pooled with them
+#       (K = 48), into OUT/eval_fresh16 and OUT/eval_fresh48, ~8 min; then, on any machine:
+#       python experiments/label_noise.py --data experiments/results/mask_h100/eval --fresh OUT/eval_fresh16 \
+#         --pooled OUT/eval_fresh48 --out experiments/results/label_noise.json
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh scaling       # issue 5: 1 GPU or all visible
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh env           # issue 2 and 4: env + U-Net, ~4 min
 set -uo pipefail
@@ -57,11 +59,12 @@ for part in "$@"; do
         2>&1 | quiet | grep -v "epoch [0-9]*/" | tail -30
       # orbax keeps each checkpoint in a folder named by its step: left out (a call brings back 16 MiB a file)
       tar -C "$work" --anchored --exclude='./run*/[0-9]*' -cf "$out/mask_pipeline.tar" . && ls -la "$out" ;;
-    relabel)  # the held-out samples in the repo again: 16 fresh draws, then 48 more pooled with those (K = 64)
-      timeout 280 python3 -m palletjax.cli relabel --data experiments/results/mask_h100/eval --out "$out/eval_fresh16" \
+    relabel)  # the held-out samples in the repo again: 16 fresh draws, then 32 more pooled with those (K = 48)
+      # (whole-length rollouts, as those labels were made before the early exit)
+      timeout 250 python3 -m palletjax.cli relabel --data experiments/results/mask_h100/eval --out "$out/eval_fresh16" \
         --draws 16 --seed 1 --json "$out/relabel_fresh16.json" 2>&1 | quiet | tail -3
-      timeout 280 python3 -m palletjax.cli relabel --data "$out/eval_fresh16" --out "$out/eval_fresh64" \
-        --draws 48 --seed 2 --add --json "$out/relabel_fresh64.json" 2>&1 | quiet | tail -3 ;;
+      timeout 320 python3 -m palletjax.cli relabel --data "$out/eval_fresh16" --out "$out/eval_fresh48" \
+        --draws 32 --seed 2 --add --json "$out/relabel_fresh48.json" 2>&1 | quiet | tail -3 ;;
     scaling)
       timeout 560 python3 benchmarks/scaling.py --out "$out/scaling_$card.json" 2>&1 | quiet | tail -12 ;;
     env)

@@ -6,8 +6,8 @@ box, placed boxes). Reported on the geometric cells both label:
   * measured: IoU of the stable class and cell agreement between the two denoised labellings
     (probability >= 0.5), and the same on the simulated cells alone;
   * predicted: what `palletjax.label_noise` expects for two independent labellings of these draw
-    counts, fitted on each labelling alone; a measured figure within the prediction's reach says
-    the ceiling model describes the labels;
+    counts, fitted on each labelling alone, with the range the counts allow; a measured figure
+    inside the range says the model of the labels holds;
   * `--pooled` (optional, e.g. the fresh draws pooled with more, `relabel --add`): the ceiling
     against those labels, and the first labelling scored against them as a mask would be.
 
@@ -82,8 +82,10 @@ def main(argv: list[str] | None = None) -> int:
           f"(simulated cells: IoU {measured['simulated']['iou']:.4f}, agreement {measured['simulated']['agreement']:.4f})")
     for name, result in predicted.items():
         between = result["between_labellings"]
-        print(f"predicted from {name}: " + ", ".join(f"K = {k}: IoU {v['iou']:.4f}, agreement {v['agreement']:.4f}"
-                                                    for k, v in between.items())
+        print(f"predicted from {name}: " + ", ".join(
+            f"K = {k}: IoU {v['iou']:.4f} ({v['iou_bounds'][0]:.4f}-{v['iou_bounds'][1]:.4f}), agreement "
+            f"{v['agreement']:.4f} ({v['agreement_bounds'][0]:.4f}-{v['agreement_bounds'][1]:.4f})"
+            for k, v in between.items())
               + f"; oracle against these labels IoU {result['observed']['iou']:.4f}")
     if args.pooled:
         pooled = dataset.Dataset(args.pooled).load()

@@ -13,7 +13,8 @@ against two kinds of labels:
 Reported per mask, label kind and source policy (and over all): IoU, precision, recall, false-stable
 rate (FP / (FP + TN)); for the learned probability, its calibration (ECE, reliability curve) against
 the soft probability; the label-noise ceiling (`palletjax.label_noise`): what a mask that knew every
-cell's true probability would score against these labels, the bound on every IoU here. A picture sets heightmap, physics probability, support mask and learned mask
+cell's true probability can be expected to score against these labels, the expected ceiling of
+every IoU here, with the range the labels allow. A picture sets heightmap, physics probability, support mask and learned mask
 side by side for a few samples.
 
     python experiments/mask_iou.py --data data/dbl data/hm data/random --run runs/mask0 \\
@@ -187,12 +188,15 @@ def main(argv: list[str] | None = None) -> int:
     sweep_by_source = {group: {f"{value:g}": classification((probability_learned >= value) & geometric,
                                                             labels["denoised"], geometric & rows[:, None, None])
                                for value in args.sweep} for group, rows in groups.items() if group != "all"}
-    # What an oracle knowing each cell's true probability would score against these labels: every
-    # IoU above is bounded by it (`label_noise`).
+    # What an oracle knowing each cell's true probability can be expected to score against these
+    # labels: the expected ceiling of every IoU above (`label_noise`).
     draws_per_cell = np.broadcast_to(samples.num_draws[:, None, None], geometric.shape)
     ceiling = {group: label_noise.label_ceiling(samples.probability[geometric & rows[:, None, None]],
                                                 draws_per_cell[geometric & rows[:, None, None]])
                for group, rows in groups.items() if np.any(geometric & rows[:, None, None]) and min(draws) >= 2}
+    # Measured, no prior: two labellings of half the draws each, from the same counts.
+    split = label_noise.split_half(samples.probability[geometric], draws_per_cell[geometric]) \
+        if len(draws) == 1 and min(draws) >= 2 else None
     calibration = mask_model.finalize_metrics(mask_model.metric_counts(
         jnp.asarray(probability_learned), jnp.asarray(samples.probability), jnp.asarray(geometric)))
 
@@ -209,15 +213,19 @@ def main(argv: list[str] | None = None) -> int:
     if c is None:
         print(f"label-noise ceiling: needs K >= 2 draws on every cell, the labels have K = {draws}")
     else:
-        print(f"label-noise ceiling (an oracle of the true probability, denoised labels): IoU {c['observed']['iou']:.4f}, "
-              f"false-stable {c['observed']['false_stable_rate']:.4f}; against fresh labels of "
-              + ", ".join(f"K = {k}: {v['iou']:.4f}" for k, v in c["fresh"].items()))
+        print(f"label-noise ceiling (an oracle of the true probability) against these labels: IoU "
+              f"{c['observed']['iou']:.4f}, false-stable {c['observed']['false_stable_rate']:.4f}; against fresh "
+              "labels of " + ", ".join(f"K = {k}: {v['iou']:.4f} ({v['iou_bounds'][0]:.4f}-{v['iou_bounds'][1]:.4f})"
+                                       for k, v in c["fresh"].items()))
+    if split is not None:
+        print(f"two labellings of {split['half_draws']} draws each (split halves, measured): IoU {split['iou']:.4f}, "
+              f"agreement {split['agreement']:.4f}")
     for value, scores in sweep.items():
         m = scores["denoised"]
         print(f"learned at threshold {value}: denoised IoU {m['iou']:.4f}, false-stable {m['false_stable_rate']:.4f}")
     report = {
         "table": table, "threshold_sweep": sweep, "threshold_sweep_by_source": sweep_by_source,
-        "label_ceiling": ceiling, "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
+        "label_ceiling": ceiling, "label_split_half": split, "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
         "samples": len(samples), "excluded_as_seen": excluded, "geometric_cells": int(geometric.sum()), "num_draws": draws,
         "split": args.split, "validation_fraction": fraction, "threshold": args.threshold,
         "data": [os.path.abspath(d) for d in args.data], "run": os.path.abspath(args.run),

@@ -201,38 +201,55 @@ def relabel(args: argparse.Namespace) -> int:
     source = dataset.Dataset(args.data)
     if not source.shards:
         raise ValueError(f"--data {args.data} holds no samples")
+    # Every shard checked before any physics runs: checksums, recorded configs.
+    tasks = []
+    for number, entry in enumerate(source.shards):
+        meta = entry.get("meta", {})
+        if "env" not in meta or "physics" not in meta:
+            raise ValueError(f"shard {entry['file']} of {args.data} does not record the env and physics "
+                             "configs it was collected with (meta 'env', 'physics')")
+        arrays = source.read_shard(entry)
+        env = {k: tuple(map(tuple, v)) if k == "box_sizes" else tuple(v) if isinstance(v, list) else v
+               for k, v in meta["env"].items()}
+        physics = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["physics"].items()}
+        # Labels from before the early exit ran every rollout its whole settle time: so do these.
+        physics.setdefault("early_exit", False)
+        try:
+            env_config = EnvConfig(**env)
+            physics_config = PhysicsConfig(**{**physics, "num_draws": args.draws})
+        except TypeError as error:  # a field this version of the configs does not have
+            raise ValueError(f"shard {entry['file']} of {args.data}: its recorded configs do not fit this "
+                             f"palletjax's EnvConfig and PhysicsConfig ({error})") from error
+        tasks.append((number, entry, meta, arrays, env_config, physics_config))
     target = dataset.Dataset(args.out)
     done = target.hashes()  # checks the output's shards; a rerun skips the shards already written
+    wanted = {"from": os.path.abspath(args.data), "draws": args.draws, "add": args.add, "seed": args.seed}
+    for entry in target.shards:
+        last = (entry.get("meta", {}).get("relabel") or [{}])[-1]
+        if {name: last.get(name) for name in wanted} != wanted:
+            raise ValueError(f"--out {args.out} holds shard {entry['file']} relabelled with "
+                             f"{ {name: last.get(name) for name in wanted} }, not {wanted}: use another --out")
     key = dataset.relabel_key(args.seed)
     start, written, rollouts, summary = time.perf_counter(), 0, 0, []
     with tqdm(total=len(source), desc="relabel", unit="sample") as bar:
-        for number, entry in enumerate(source.shards):
-            meta = entry.get("meta", {})
-            if "env" not in meta or "physics" not in meta:
-                raise ValueError(f"shard {entry['file']} of {args.data} does not record the env and physics "
-                                 "configs it was collected with (meta 'env', 'physics')")
-            arrays = source.read_shard(entry)
+        for number, entry, meta, arrays, env_config, physics_config in tasks:
             if set(arrays["sample_hash"].tolist()) <= done:
                 bar.update(int(entry["num_samples"]))
                 continue
-            env = {k: tuple(map(tuple, v)) if k == "box_sizes" else tuple(v) if isinstance(v, list) else v
-                   for k, v in meta["env"].items()}
-            physics = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["physics"].items()}
-            try:
-                env_config = EnvConfig(**env)
-                physics_config = PhysicsConfig(**{**physics, "num_draws": args.draws})
-            except TypeError as error:  # a field this version of the configs does not have
-                raise ValueError(f"shard {entry['file']} of {args.data}: its recorded configs do not fit this "
-                                 f"palletjax's EnvConfig and PhysicsConfig ({error})") from error
             labeller = Labeller(env_config, physics_config, devices=args.devices)
             samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
-            relabelled = dataset.relabel(jax.random.fold_in(key, number), samples, labeller, env_config,
-                                         add=args.add, pairs_per_call=args.pairs_per_call, progress=bar.update)
+            # The shard's checksum keys its draws too: relabelling a relabelled shard with the same
+            # seed draws afresh, so pooled draws never repeat.
+            shard_key = jax.random.fold_in(jax.random.fold_in(key, number), int(entry["sha256"][:8], 16))
+            relabelled = dataset.relabel(shard_key, samples, labeller, env_config, add=args.add,
+                                         pairs_per_call=args.pairs_per_call, progress=bar.update)
             rollouts += int(samples.simulated.sum()) * args.draws
-            info = {"from": os.path.abspath(args.data), "shard": entry["file"], "draws": args.draws,
-                    "add": args.add, "seed": args.seed, "device": jax.devices()[0].device_kind}
-            written += target.append(relabelled, env_config, {**meta, "physics": dataclasses.asdict(physics_config),
-                                                              "relabel": info})
+            info = {**wanted, "shard": entry["file"], "draws_total": sorted(set(relabelled.num_draws.tolist())),
+                    "device": jax.devices()[0].device_kind}
+            history = meta.get("relabel", [])
+            history = history if isinstance(history, list) else [history]
+            written += target.append(relabelled, env_config, {
+                **meta, "physics": dataclasses.asdict(physics_config), "relabel": [*history, info]})
             summary.append(dataset.summarize(relabelled))
     elapsed = time.perf_counter() - start
     draws = sorted(set(target.load().num_draws.tolist())) if len(target) else []

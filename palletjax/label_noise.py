@@ -1,20 +1,29 @@
-"""How well any mask can score against labels that are themselves noisy: the label-noise ceiling.
+"""How well any mask can be expected to score against labels that are themselves noisy.
 
 A cell's physics label is the fraction k / K of K noise draws that stayed stable, and the denoised
 label is k / K >= 0.5. Even a mask that knew every cell's true probability of stability p and said
 "stable" exactly where p >= 0.5 (the oracle) disagrees with such labels wherever p is near 0.5: with
-K = 16 a cell at p = 0.55 is labelled unstable 40 % of the time. The oracle's expected score is the
-ceiling of every IoU measured against these labels.
+K = 16 a cell at p = 0.55 is labelled unstable 26 % of the time. The oracle's expected score is the
+expected ceiling of the IoU measured against these labels (a mask can beat it on one sample only
+by luck; with 8 of 16 counted stable, the best threshold on p is a hair below 0.5, which moves the
+IoU by under 0.001 on the held-out data).
 
-The true probabilities are unknown; what is known is the histogram of counts k over the cells. The
-distribution of p across cells (the prior) is estimated from it by nonparametric maximum likelihood
-(EM over a grid of p values, Laird 1978: the prior that makes the observed counts most likely), and
-each cell's posterior P(p >= 0.5 | k, K) then gives the oracle's expected confusion counts. It needs
-K >= 2 draws a cell: single draws tell only the mean of p, not how it spreads over the cells. The
-estimate rests on one assumption: a cell's K draws are independent Bernoulli(p), which is how the
-labeller draws them (`physics.cell_noise`). It says nothing of a model's error beyond the labels.
+The true probabilities are unknown; what the labels tell is the histogram of counts k over the
+cells, and with it the distribution of p across cells (the prior) only in part: with K = 16 the fine
+shape of the prior near 0.5, which decides the ceiling, is barely identified. So two things are
+reported, assuming only that a cell's K draws are independent Bernoulli(p) (how the labeller draws
+them, `physics.cell_noise`) and that all cells share one prior:
+  * bounds: the least and the most any prior can give whose expected count histogram lies within
+    z standard errors of the observed one in every bin, z set so that the true prior's histogram is
+    inside with probability `confidence` (Bonferroni over the bins, normal approximation); a
+    linear-fractional program over the prior's weights on a grid of p, solved as a linear program
+    (Charnes-Cooper);
+  * point: the values under the nonparametric maximum-likelihood prior (EM, Laird 1978), one member
+    of that set; it drifts as EM runs on, the bounds do not.
+The figures for labels of more draws than the data's (K' > K) are extrapolations, and their bounds
+say how little the data pin them down.
 
-Pure NumPy (host), on the flat arrays of the feasible cells.
+Pure NumPy and SciPy (host), on the flat arrays of the feasible cells.
 """
 
 from __future__ import annotations
@@ -22,86 +31,180 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.optimize import linprog
+from scipy.stats import norm
 
 
 def _binomial_pmf(k: np.ndarray, n: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """P(k successes of n | p), broadcast; exact for the small n of label draws."""
+    """P(k successes of n | p), broadcast, in log space (no overflow for any n); exact at p = 0 and 1."""
     k, n, p = np.broadcast_arrays(np.asarray(k, np.int64), np.asarray(n, np.int64), np.asarray(p, np.float64))
-    comb = np.vectorize(math.comb, otypes=[np.float64])(n, k)
+    log_comb = np.vectorize(lambda a, b: math.lgamma(a + 1) - math.lgamma(b + 1) - math.lgamma(a - b + 1),
+                            otypes=[np.float64])(n, k)
     with np.errstate(divide="ignore", invalid="ignore"):
-        pmf = comb * np.where(k > 0, p, 1.0) ** k * np.where(n - k > 0, 1.0 - p, 1.0) ** (n - k)
-    return np.where((p == 0.0) & (k > 0) | (p == 1.0) & (k < n), 0.0, pmf)
+        log_p = np.where(k > 0, k * np.log(p), 0.0)
+        log_q = np.where(n - k > 0, (n - k) * np.log1p(-p), 0.0)
+        pmf = np.exp(log_comb + log_p + log_q)
+    return np.where(np.isfinite(pmf), pmf, 0.0)
 
 
-def fit_prior(successes: np.ndarray, draws: np.ndarray, grid_points: int = 201, iterations: int = 3000):
-    """(G,) grid of p in [0, 1] and (G,) prior weights: the NPMLE of p's distribution over the cells.
+def count_histogram(probability: np.ndarray, draws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(U, 2) distinct (K, k) pairs and (U,) how many cells have each, from stable fractions and K."""
+    probability, draws = np.asarray(probability, np.float64).ravel(), np.asarray(draws, np.int64).ravel()
+    successes = probability * draws
+    rounded = np.round(successes)
+    if np.any(np.abs(successes - rounded) > 1e-3):
+        worst = int(np.argmax(np.abs(successes - rounded)))
+        raise ValueError(f"label_ceiling: probability {probability[worst]} is not a fraction of its draws "
+                         f"{draws[worst]} (cell {worst}): probability x draws must be whole")
+    return np.unique(np.stack([draws, rounded.astype(np.int64)], axis=-1), axis=0, return_counts=True)
 
-    successes, draws: (C,) int, each cell's stable draws k and its draw count K (K may vary by cell).
-    """
-    pairs, counts = np.unique(np.stack([draws, successes], axis=-1), axis=0, return_counts=True)
-    grid = np.linspace(0.0, 1.0, grid_points)
+
+def fit_prior(pairs: np.ndarray, counts: np.ndarray, grid: np.ndarray, max_iterations: int = 100_000,
+              tolerance: float = 1e-10) -> tuple[np.ndarray, dict]:
+    """(G,) prior weights on `grid`: the NPMLE of p's distribution over the cells, by EM until the mean
+    log-likelihood per cell gains less than `tolerance` in an iteration; and {iterations, log_likelihood}."""
     likelihood = _binomial_pmf(pairs[:, 1, None], pairs[:, 0, None], grid[None])  # (U, G)
-    weight = np.full(grid_points, 1.0 / grid_points)
-    for _ in range(iterations):
-        posterior = likelihood * weight
-        posterior /= posterior.sum(axis=1, keepdims=True)
-        weight = (counts[:, None] * posterior).sum(axis=0) / counts.sum()
-    return grid, weight
+    weight = np.full(len(grid), 1.0 / len(grid))
+    share = counts / counts.sum()
+    previous = -np.inf
+    for iteration in range(1, max_iterations + 1):
+        mixture = likelihood @ weight  # (U,)
+        value = float(share @ np.log(np.maximum(mixture, 1e-300)))
+        if value - previous < tolerance:
+            break
+        previous = value
+        weight = weight * (likelihood.T @ (share / np.maximum(mixture, 1e-300)))
+    return weight, {"iterations": iteration, "log_likelihood": value * float(counts.sum())}
 
 
-def _scores(tp: float, fp: float, fn: float, tn: float) -> dict:
-    return {"iou": tp / max(tp + fp + fn, 1e-12), "precision": tp / max(tp + fp, 1e-12),
-            "recall": tp / max(tp + fn, 1e-12), "false_stable_rate": fp / max(fp + tn, 1e-12)}
+def _ratio_bounds(numerator: np.ndarray, denominator: np.ndarray, a_ub: np.ndarray, b_ub: np.ndarray) -> list[float]:
+    """[min, max] of (numerator . w) / (denominator . w) over w >= 0, sum w = 1, a_ub w <= b_ub."""
+    grid_points = len(numerator)
+    # Charnes-Cooper: y = s w with s = 1 / (denominator . w); variables [y (G), s].
+    a_ub_cc = np.hstack([a_ub, -b_ub[:, None]])
+    a_eq = np.vstack([np.append(np.ones(grid_points), -1.0), np.append(denominator, 0.0)])
+    b_eq = np.array([0.0, 1.0])
+    bounds = []
+    for sign in (1.0, -1.0):
+        result = linprog(sign * np.append(numerator, 0.0), A_ub=a_ub_cc, b_ub=np.zeros(len(b_ub)), A_eq=a_eq,
+                         b_eq=b_eq, bounds=(0, None), method="highs")
+        if result.status == 2:  # infeasible: no prior's histogram is that close to the observed one
+            raise ValueError("label_ceiling: no prior on the grid fits the count histogram at this confidence; "
+                             "a higher confidence or a finer grid widens the set")
+        if not result.success:
+            raise RuntimeError(f"label_ceiling: the bound's linear program failed: {result.message}")
+        bounds.append(sign * float(result.fun))
+    return bounds
+
+
+def _scores(tp, fp, fn, tn) -> dict:
+    return {"iou": float(tp / max(tp + fp + fn, 1e-12)), "precision": float(tp / max(tp + fp, 1e-12)),
+            "recall": float(tp / max(tp + fn, 1e-12)), "false_stable_rate": float(fp / max(fp + tn, 1e-12))}
+
+
+def split_half(probability: np.ndarray, draws: np.ndarray, threshold: float = 0.5) -> dict:
+    """Two labellings measured from one: each cell's K draws split at random into two halves of K // 2.
+
+    Given k stable draws of K, the stable draws in one half are hypergeometric, so the expected
+    agreement and stable-class IoU of the two half-labellings (k_half / (K // 2) >= threshold) follow
+    from the counts exactly, with no prior: a measured check of `label_ceiling`'s
+    `between_labellings` at K' = K // 2. Cells with an odd K leave one draw out of both halves.
+    Returns {"half_draws", "iou", "agreement", "cells"} (expectations over the random splits).
+    """
+    pairs, counts = count_histogram(probability, draws)
+    both_sum = either_sum = agree_sum = 0.0
+    halves = sorted({int(k) // 2 for k in pairs[:, 0]})
+    if len(halves) != 1 or halves[0] < 1:
+        raise ValueError(f"split_half: the cells need one draw count K >= 2 (halves of {halves})")
+    half = halves[0]
+    for (k_draws, k), count in zip(pairs, counts):
+        k_draws, k = int(k_draws), int(k)
+        # Odd K: the halves take 2 * half of the K draws; the left-out draw is stable with odds k / K.
+        options = [(k_draws, k, 1.0)] if k_draws == 2 * half else [
+            (2 * half, k - 1, k / k_draws), (2 * half, k, 1 - k / k_draws)]
+        for pool, stable, weight in options:
+            if stable < 0 or stable > pool:
+                continue
+            j = np.arange(max(0, stable - half), min(half, stable) + 1)
+            pmf = np.array([math.comb(stable, a) * math.comb(pool - stable, half - a) for a in j], np.float64)
+            pmf /= math.comb(pool, half)
+            first = j >= threshold * half - 1e-9
+            second = (stable - j) >= threshold * half - 1e-9
+            both_sum += count * weight * float(pmf @ (first & second))
+            either_sum += count * weight * float(pmf @ (first | second))
+            agree_sum += count * weight * float(pmf @ (first == second))
+    return {"half_draws": half, "iou": both_sum / max(either_sum, 1e-12), "agreement": agree_sum / counts.sum(),
+            "cells": int(counts.sum())}
 
 
 def label_ceiling(probability: np.ndarray, draws: np.ndarray, fresh_draws: tuple[int, ...] = (1, 16, 64, 256),
-                  threshold: float = 0.5, grid_points: int = 201, iterations: int = 3000) -> dict:
-    """The oracle's expected scores against these labels and against fresh ones of K' draws.
+                  threshold: float = 0.5, confidence: float = 0.95, grid_points: int = 201) -> dict:
+    """The oracle's expected scores against labels of K' draws, and two K'-draw labellings' agreement.
 
-    probability: (C,) float, each feasible cell's stable fraction k / K; draws: (C,) int, its K.
+    probability: (C,) float, each feasible cell's stable fraction k / K; draws: (C,) int, its K (>= 2).
     The oracle says stable where the true p >= threshold; a label is stable where k / K >= threshold.
-    Returns {"observed": scores against the given labels, "fresh": {K': scores against labels of K'
-    new draws}, "between_labellings": {K': IoU and cell agreement of two independent labellings of K'
-    draws each}, "ambiguous_fraction": prior mass with p in [0.2, 0.8]}; scores are IoU, precision,
-    recall and false-stable rate of the stable class, as `mask_model.finalize_metrics` defines them.
+    Returns {"fresh": {K': oracle against labels of K' fresh draws: IoU, precision, recall,
+    false-stable rate (as `mask_model.finalize_metrics`) under the NPMLE prior, and "iou_bounds",
+    "false_stable_rate_bounds" over the priors that fit}, "between_labellings": {K': two independent
+    labellings of K' draws each against each other: "iou", "agreement" and their bounds},
+    "observed": the oracle against the given labels themselves (NPMLE posterior of each cell),
+    "ambiguous_fraction": NPMLE prior mass with p in [0.2, 0.8], "fit": EM's iterations and
+    log-likelihood, and the inputs' sizes}.
     """
     probability, draws = np.asarray(probability, np.float64).ravel(), np.asarray(draws).ravel()
     if probability.shape != draws.shape or probability.size == 0:
         raise ValueError(f"label_ceiling: probability {probability.shape} and draws {draws.shape} must be one "
                          "non-empty shape")
     if np.any(draws < 2) or np.any((probability < 0) | (probability > 1)):
-        # One draw per cell tells only the mean of p over the cells, not how p is spread: no ceiling.
+        # One draw per cell tells only the mean of p over the cells, not how it spreads.
         raise ValueError(f"label_ceiling: draws must be >= 2 on every cell (got {int(draws.min())}) and "
                          "probability in [0, 1]")
-    successes = np.round(probability * draws).astype(np.int64)
-    grid, weight = fit_prior(successes, draws, grid_points, iterations)
-    oracle = grid >= threshold  # (G,)
-    pairs, counts = np.unique(np.stack([draws, successes], axis=-1), axis=0, return_counts=True)
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"label_ceiling: confidence must be in (0, 1), got {confidence}")
+    pairs, counts = count_histogram(probability, draws)
+    grid = np.linspace(0.0, 1.0, grid_points)
+    weight, fit = fit_prior(pairs, counts, grid)
+    oracle = (grid >= threshold).astype(np.float64)  # (G,)
+
+    # The priors that fit: every (K, k) bin's expected count within z standard errors of its count,
+    # over every bin of every K present (a bin no cell fell in is a constraint too).
+    present = np.unique(pairs[:, 0])
+    every = np.array([(k, j) for k in present for j in range(int(k) + 1)], np.int64)
+    observed_count = {(int(a), int(b)): int(c) for (a, b), c in zip(pairs, counts)}
+    bins = np.array([observed_count.get((int(a), int(b)), 0) for a, b in every], np.float64)
+    z = float(norm.ppf(1.0 - (1.0 - confidence) / (2 * len(every))))
+    cells_with = {int(k): int(counts[pairs[:, 0] == k].sum()) for k in np.unique(pairs[:, 0])}
+    total = np.array([cells_with[int(k)] for k in every[:, 0]], np.float64)
+    expected = total[:, None] * _binomial_pmf(every[:, 1, None], every[:, 0, None], grid[None])  # (bins, G)
+    slack = z * np.sqrt(np.maximum(bins * (1.0 - bins / total), 1.0))
+    a_ub = np.vstack([expected, -expected])
+    b_ub = np.concatenate([bins + slack, -(bins - slack)])
+
+    def stable_label(k_draws: int) -> np.ndarray:  # (G,) P(a K'-draw label says stable | p)
+        k = np.arange(k_draws + 1)
+        return _binomial_pmf(k[:, None], k_draws, grid[None])[k >= threshold * k_draws - 1e-9].sum(axis=0)
+
+    fresh, between = {}, {}
+    for k_draws in fresh_draws:
+        q = stable_label(k_draws)
+        tp, fp, fn, tn = oracle * q, oracle * (1 - q), (1 - oracle) * q, (1 - oracle) * (1 - q)
+        fresh[str(k_draws)] = {**_scores(weight @ tp, weight @ fp, weight @ fn, weight @ tn),
+                               "iou_bounds": _ratio_bounds(tp, tp + fp + fn, a_ub, b_ub),
+                               "false_stable_rate_bounds": _ratio_bounds(fp, fp + tn, a_ub, b_ub)}
+        both, one = q * q, q * (1 - q)
+        agreement = _ratio_bounds(1 - 2 * one, np.ones_like(q), a_ub, b_ub)
+        between[str(k_draws)] = {"iou": float(weight @ both / max(weight @ (both + 2 * one), 1e-12)),
+                                 "agreement": float(1 - 2 * weight @ one),
+                                 "iou_bounds": _ratio_bounds(both, both + 2 * one, a_ub, b_ub),
+                                 "agreement_bounds": agreement}
+
+    # Against the given labels: each cell's posterior under the NPMLE prior.
     posterior = _binomial_pmf(pairs[:, 1, None], pairs[:, 0, None], grid[None]) * weight
-    posterior /= posterior.sum(axis=1, keepdims=True)  # (U, G): p given a cell's (K, k)
-    says_stable = posterior @ oracle  # (U,) P(p >= threshold | k, K)
+    posterior /= np.maximum(posterior.sum(axis=1, keepdims=True), 1e-300)
+    says_stable = posterior @ oracle  # (U,)
     labelled = pairs[:, 1] >= threshold * pairs[:, 0] - 1e-9
-    observed = _scores(
-        tp=float(np.sum(counts * says_stable * labelled)), fp=float(np.sum(counts * says_stable * ~labelled)),
-        fn=float(np.sum(counts * (1 - says_stable) * labelled)), tn=float(np.sum(counts * (1 - says_stable) * ~labelled)))
-    total = probability.size * weight  # (G,) expected cells at each p
-    fresh = {}
-    for k_draws in fresh_draws:
-        k = np.arange(k_draws + 1)
-        # P(a fresh K'-draw label says stable | p), (G,)
-        stable_label = _binomial_pmf(k[:, None], k_draws, grid[None])[k >= threshold * k_draws - 1e-9].sum(axis=0)
-        fresh[str(k_draws)] = _scores(
-            tp=float(np.sum(total * oracle * stable_label)), fp=float(np.sum(total * oracle * (1 - stable_label))),
-            fn=float(np.sum(total * ~oracle * stable_label)), tn=float(np.sum(total * ~oracle * (1 - stable_label))))
-    # Two independent labellings of K' draws each, against each other (no oracle): what a second,
-    # fresh labelling of the same cells should measure.
-    between = {}
-    for k_draws in fresh_draws:
-        k = np.arange(k_draws + 1)
-        q = _binomial_pmf(k[:, None], k_draws, grid[None])[k >= threshold * k_draws - 1e-9].sum(axis=0)
-        both, one = float(np.sum(total * q * q)), float(np.sum(total * q * (1 - q)))
-        between[str(k_draws)] = {"iou": both / max(both + 2 * one, 1e-12),
-                                 "agreement": 1.0 - 2 * one / max(float(total.sum()), 1e-12)}
+    observed = _scores(np.sum(counts * says_stable * labelled), np.sum(counts * says_stable * ~labelled),
+                       np.sum(counts * (1 - says_stable) * labelled), np.sum(counts * (1 - says_stable) * ~labelled))
     return {"observed": observed, "fresh": fresh, "between_labellings": between, "cells": int(probability.size),
-            "draws": sorted(set(draws.tolist())), "threshold": threshold,
-            "ambiguous_fraction": float(weight[(grid >= 0.2) & (grid <= 0.8)].sum())}
+            "draws": sorted(set(draws.tolist())), "threshold": threshold, "confidence": confidence, "z": z,
+            "ambiguous_fraction": float(weight[(grid >= 0.2) & (grid <= 0.8)].sum()), "fit": fit}

@@ -8,6 +8,7 @@ the MJX labeller on a tiny setting.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -402,7 +403,12 @@ def test_collect_command_labels_with_physics(tmp_path, capsys):
     np.testing.assert_allclose(pooled.probability, (samples.probability + fresh.probability) / 2)
     assert set(np.unique(pooled.probability).tolist()) <= {0.0, 0.25, 0.5, 0.75, 1.0}
     meta = Dataset(str(tmp_path / "pooled")).shards[0]["meta"]
-    assert meta["relabel"]["add"] is True and meta["physics"]["num_draws"] == 2 and meta["policy"] == "dbl"
+    assert meta["relabel"][-1]["add"] is True and meta["relabel"][-1]["draws_total"] == [4]
+    assert meta["physics"]["num_draws"] == 2 and meta["policy"] == "dbl"
+    # A rerun into that folder with other arguments would mix two labellings: refused, before physics.
+    assert main(["relabel", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "pooled"), "--draws", "3",
+                 "--seed", "5", "--add"]) == 2
+    assert "relabelled with" in capsys.readouterr().err
 
 
 class ConstantLabeller:
@@ -443,7 +449,11 @@ def test_relabel_replaces_or_pools_the_stored_draws(collected):
         dataset.relabel(dataset.relabel_key(0), other, labeller, COLLECT_CONFIG, add=True)
     with pytest.raises(ValueError, match="pairs_per_call"):
         dataset.relabel(dataset.relabel_key(0), samples, labeller, COLLECT_CONFIG, pairs_per_call=0)
-    assert not np.array_equal(jax.random.key_data(dataset.relabel_key(3)), jax.random.key_data(jax.random.key(3)))
+    # Never the key `collect` labels with for the same seed (its first batch's is split(key, 4)[3]).
+    for seed in range(4):
+        relabel = jax.random.key_data(dataset.relabel_key(seed))
+        assert not any(np.array_equal(relabel, jax.random.key_data(k))
+                       for k in [jax.random.key(seed), *jax.random.split(jax.random.key(seed), 4)])
 
 
 def test_relabel_command_rejects_bad_input_before_any_physics(collected, tmp_path, capsys):
@@ -451,7 +461,11 @@ def test_relabel_command_rejects_bad_input_before_any_physics(collected, tmp_pat
     an empty dataset, a shard that does not record the configs it was collected with."""
     samples, _ = collected
     data = str(tmp_path / "data")
-    Dataset(data).append(samples, COLLECT_CONFIG, {"policy": "random"})  # no 'env' or 'physics' in the meta
+    configs = {"env": dataclasses.asdict(COLLECT_CONFIG), "physics": dataclasses.asdict(PhysicsConfig())}
+    half = len(samples) // 2
+    Dataset(data).append(samples.take(np.arange(half)), COLLECT_CONFIG, configs)
+    # The second shard does not record the configs: found before the first is simulated.
+    Dataset(data).append(samples.take(np.arange(half, len(samples))), COLLECT_CONFIG, {"policy": "random"})
     for argv, message in (
         (["--data", data, "--out", str(tmp_path / "a"), "--draws", "0"], "--draws must be >= 1"),
         (["--data", data, "--out", data], "--out must be another folder"),

@@ -29,8 +29,16 @@ def test_ceiling_matches_the_exact_oracle_score_on_a_known_population():
     tp = 0.2 * mid + 0.5 * high
     fp = 0.2 * (1 - mid) + 0.5 * (1 - high)
     fn = 0.3 * low
-    assert result["observed"]["iou"] == pytest.approx(tp / (tp + fp + fn), abs=0.006)
-    assert result["fresh"]["16"]["iou"] == pytest.approx(tp / (tp + fp + fn), abs=0.006)
+    exact = tp / (tp + fp + fn)
+    assert result["observed"]["iou"] == pytest.approx(exact, abs=0.006)
+    assert result["fresh"]["16"]["iou"] == pytest.approx(exact, abs=0.006)
+    # The priors that fit the histogram hold the true one: the bounds bracket the exact score, and
+    # on a population this well separated they are narrow.
+    low_bound, high_bound = result["fresh"]["16"]["iou_bounds"]
+    assert low_bound <= exact <= high_bound and high_bound - low_bound < 0.05
+    fs_exact = 0.2 * (1 - mid) / (0.2 * (1 - mid) + 0.3 * (1 - low))  # FP / (FP + TN); TN: the 0.02 cells
+    assert result["fresh"]["16"]["false_stable_rate_bounds"][0] <= fs_exact <= \
+        result["fresh"]["16"]["false_stable_rate_bounds"][1]
     # One fresh draw: the paper's single-draw labels.
     tp1, fp1, fn1 = 0.2 * 0.6 + 0.5 * 0.98, 0.2 * 0.4 + 0.5 * 0.02, 0.3 * 0.02
     assert result["fresh"]["1"]["iou"] == pytest.approx(tp1 / (tp1 + fp1 + fn1), abs=0.01)
@@ -45,6 +53,18 @@ def test_ceiling_matches_the_exact_oracle_score_on_a_known_population():
     one = sum(share[p] * q[p] * (1 - q[p]) for p in q)
     assert result["between_labellings"]["16"]["iou"] == pytest.approx(both / (both + 2 * one), abs=0.006)
     assert result["between_labellings"]["16"]["agreement"] == pytest.approx(1 - 2 * one, abs=0.006)
+    low_bound, high_bound = result["between_labellings"]["16"]["agreement_bounds"]
+    assert low_bound <= 1 - 2 * one <= high_bound
+
+
+def test_binomial_pmf_edges_and_large_draw_counts():
+    """Exact at p = 0 and 1 and at k = 0 and n, and no overflow where comb(n, k) exceeds a float."""
+    pmf = label_noise._binomial_pmf
+    assert pmf(0, 16, 0.0) == 1.0 and pmf(3, 16, 0.0) == 0.0 and pmf(16, 16, 1.0) == 1.0 and pmf(15, 16, 1.0) == 0.0
+    assert pmf(5, 16, 0.3) == pytest.approx(math.comb(16, 5) * 0.3**5 * 0.7**11, rel=1e-9)
+    big = pmf(np.arange(2001), 2000, 0.5)
+    assert np.all(np.isfinite(big)) and big.sum() == pytest.approx(1.0, abs=1e-9)
+    assert big[1000] == pytest.approx(math.sqrt(2 / (math.pi * 2000)), rel=1e-3)
 
 
 def test_ceiling_is_one_when_no_cell_is_ambiguous():
@@ -63,16 +83,23 @@ def test_ceiling_handles_mixed_draw_counts():
     k = rng.binomial(draws, truth)
     result = label_noise.label_ceiling(k / draws, draws)
     assert result["draws"] == [8, 32]
-    # Labels of p = 0.95 at K = 8 are unstable with P(k <= 3) ~ 4e-4: near-perfect.
-    assert result["observed"]["iou"] > 0.995
+    # Against the given labels: the oracle is right on a cell unless its label flipped, P(k / K on
+    # the wrong side of 0.5), which for K = 8 is P(k <= 3 | 0.95) and P(k >= 4 | 0.05).
+    flip8, flip32 = 1 - _stable_label(0.95, 8), 1 - _stable_label(0.95, 32)
+    flips = 0.5 * (0.5 * (flip8 + _stable_label(0.05, 8)) + 0.5 * (flip32 + _stable_label(0.05, 32)))
+    stable_share = 0.5
+    assert 1 - result["observed"]["iou"] == pytest.approx(flips / stable_share, abs=0.004)
+    assert result["fresh"]["1"]["iou"] == pytest.approx(0.95 * 0.5 / (0.5 + 0.05 * 0.5), abs=0.01)
 
 
 @pytest.mark.parametrize("probability, draws, field", [
     (np.array([0.5, 1.0]), np.array([1, 1]), "draws"),
     (np.array([0.5, 1.5]), np.array([16, 16]), "probability"),
     (np.array([0.5]), np.array([16, 16]), "probability"),
+    (np.array([0.3, 1.0]), np.array([16, 16]), "not a fraction of its draws"),
 ])
 def test_ceiling_rejects_bad_input(probability, draws, field):
+    """Bad input is a ValueError naming what is wrong."""
     with pytest.raises(ValueError, match=field):
         label_noise.label_ceiling(probability, draws)
 
@@ -118,3 +145,24 @@ def test_label_noise_script_measures_two_labellings_and_predicts_them(tmp_path):
     assert predicted["agreement"] == pytest.approx(report["measured"]["geometric"]["agreement"], abs=0.02)
     assert report["pooled"]["draws"] == [64]
     assert report["pooled"]["ceiling"]["observed"]["iou"] > report["predicted"]["data"]["observed"]["iou"]
+
+
+def test_split_half_measures_two_half_labellings_exactly():
+    """Cells at known p with K = 16 draws: the two 8-draw halves of a cell are two independent 8-draw
+    labellings, so the split-half agreement converges on the exact two-labelling figure; it is also
+    what `label_ceiling` predicts for K' = 8 (which 16-draw counts identify)."""
+    rng = np.random.default_rng(4)
+    truth = rng.choice([0.1, 0.45, 0.7, 0.99], size=60_000, p=[0.3, 0.1, 0.1, 0.5])
+    k = rng.binomial(16, truth)
+    measured = label_noise.split_half(k / 16, np.full(len(k), 16))
+    q = {p: _stable_label(p, 8) for p in (0.1, 0.45, 0.7, 0.99)}
+    share = {0.1: 0.3, 0.45: 0.1, 0.7: 0.1, 0.99: 0.5}
+    both = sum(share[p] * q[p] ** 2 for p in q)
+    one = sum(share[p] * q[p] * (1 - q[p]) for p in q)
+    assert measured["half_draws"] == 8
+    assert measured["agreement"] == pytest.approx(1 - 2 * one, abs=0.004)
+    assert measured["iou"] == pytest.approx(both / (both + 2 * one), abs=0.005)
+    predicted = label_noise.label_ceiling(k / 16, np.full(len(k), 16), fresh_draws=(8,))["between_labellings"]["8"]
+    assert predicted["agreement"] == pytest.approx(measured["agreement"], abs=1e-3)
+    with pytest.raises(ValueError, match="one draw count"):
+        label_noise.split_half(np.array([0.5, 0.5]), np.array([16, 8]))
