@@ -191,6 +191,7 @@ def relabel(args: argparse.Namespace) -> int:
         raise ValueError("--out must be another folder than --data (a relabelled sample has the same identity)")
 
     import jax
+    import numpy as np
     from tqdm import tqdm
 
     from palletjax import dataset
@@ -202,7 +203,7 @@ def relabel(args: argparse.Namespace) -> int:
     if not source.shards:
         raise ValueError(f"--data {args.data} holds no samples")
     # Every shard checked before any physics runs: checksums, recorded configs.
-    tasks = []
+    tasks, labellers = [], {}
     for number, entry in enumerate(source.shards):
         meta = entry.get("meta", {})
         if "env" not in meta or "physics" not in meta:
@@ -220,23 +221,33 @@ def relabel(args: argparse.Namespace) -> int:
         except TypeError as error:  # a field this version of the configs does not have
             raise ValueError(f"shard {entry['file']} of {args.data}: its recorded configs do not fit this "
                              f"palletjax's EnvConfig and PhysicsConfig ({error})") from error
-        tasks.append((number, entry, meta, arrays, env_config, physics_config))
+        if args.add:  # pooling needs the cells the stored labels simulated: planned before any physics
+            samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
+            labeller = labellers.setdefault((env_config, physics_config),
+                                            Labeller(env_config, physics_config, devices=args.devices))
+            planned = labeller.plan(dataset.states_from_samples(samples, env_config), samples.box_dims).simulate
+            dataset.check_same_cells(np.asarray(planned), samples.simulated, entry["file"])
+        tasks.append((number, entry, meta, env_config, physics_config))  # arrays read again below: no hoard
     target = dataset.Dataset(args.out)
     done = target.hashes()  # checks the output's shards; a rerun skips the shards already written
-    wanted = {"from": os.path.abspath(args.data), "draws": args.draws, "add": args.add, "seed": args.seed}
+    wanted = {"from": os.path.abspath(args.data), "draws": args.draws, "add": args.add, "seed": args.seed,
+              "pairs_per_call": args.pairs_per_call}
     for entry in target.shards:
-        last = (entry.get("meta", {}).get("relabel") or [{}])[-1]
+        history = entry.get("meta", {}).get("relabel") or [{}]
+        last = (history if isinstance(history, list) else [history])[-1]
         if {name: last.get(name) for name in wanted} != wanted:
             raise ValueError(f"--out {args.out} holds shard {entry['file']} relabelled with "
                              f"{ {name: last.get(name) for name in wanted} }, not {wanted}: use another --out")
     key = dataset.relabel_key(args.seed)
     start, written, rollouts, summary = time.perf_counter(), 0, 0, []
     with tqdm(total=len(source), desc="relabel", unit="sample") as bar:
-        for number, entry, meta, arrays, env_config, physics_config in tasks:
+        for number, entry, meta, env_config, physics_config in tasks:
+            arrays = source.read_shard(entry)
             if set(arrays["sample_hash"].tolist()) <= done:
                 bar.update(int(entry["num_samples"]))
                 continue
-            labeller = Labeller(env_config, physics_config, devices=args.devices)
+            labeller = labellers.setdefault((env_config, physics_config),
+                                            Labeller(env_config, physics_config, devices=args.devices))
             samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
             # The shard's checksum keys its draws too: relabelling a relabelled shard with the same
             # seed draws afresh, so pooled draws never repeat.

@@ -583,12 +583,13 @@ def collect(
     return deduplicate(concatenate(parts))
 
 
-def _check_same_cells(simulated: np.ndarray, stored: np.ndarray) -> None:
+def check_same_cells(simulated: np.ndarray, stored: np.ndarray, where: str = "the samples") -> None:
+    """Raises ValueError unless a labeller's (M, L, W) simulated cells are the stored ones (pooling needs it)."""
     differ = np.nonzero(np.any(simulated != stored, axis=(1, 2)))[0]
     if len(differ):
         raise ValueError(f"relabel add=True: the labeller simulates other cells than the stored labels did on "
-                         f"{len(differ)} of {len(stored)} samples (first: {int(differ[0])}); pooled draws need "
-                         "the physics config the samples were collected with")
+                         f"{len(differ)} of {len(stored)} samples of {where} (first: {int(differ[0])}); pooled "
+                         "draws need the physics config the samples were collected with")
 
 
 # Folded into the relabelling key: its draws never repeat a collection's (which splits the same seed).
@@ -625,7 +626,7 @@ def relabel(
     states = states_from_samples(samples, env_config)
     if add and hasattr(labeller, "plan"):  # the cells to simulate are known before any physics runs
         planned = np.asarray(labeller.plan(states, jnp.asarray(samples.box_dims)).simulate)
-        _check_same_cells(planned, samples.simulated)
+        check_same_cells(planned, samples.simulated)
     probability, simulated, fresh_draws = [], [], 0
     for begin in range(0, len(samples), pairs_per_call):
         index = np.arange(begin, min(begin + pairs_per_call, len(samples)))
@@ -639,7 +640,7 @@ def relabel(
     if not add:
         return samples.replace(probability=fresh.astype(np.float32), simulated=fresh_simulated,
                                num_draws=np.full(len(samples), fresh_draws, np.int32))
-    _check_same_cells(fresh_simulated, samples.simulated)
+    check_same_cells(fresh_simulated, samples.simulated)
     stored = samples.num_draws[:, None, None].astype(np.float64)
     pooled = (samples.probability * stored + fresh * fresh_draws) / (stored + fresh_draws)
     return samples.replace(probability=pooled.astype(np.float32), num_draws=samples.num_draws + fresh_draws)

@@ -13,9 +13,10 @@ cells, and with it the distribution of p across cells (the prior) only in part: 
 shape of the prior near 0.5, which decides the ceiling, is barely identified. So two things are
 reported, assuming only that a cell's K draws are independent Bernoulli(p) (how the labeller draws
 them, `physics.cell_noise`) and that all cells share one prior:
-  * bounds: the least and the most any prior can give whose expected count histogram lies within
-    z standard errors of the observed one in every bin, z set so that the true prior's histogram is
-    inside with probability `confidence` (Bonferroni over the bins, normal approximation); a
+  * bounds: the least and the most any prior on the grid can give whose expected count histogram
+    lies, in every bin, within the Wilson score interval of the observed share at a z set so that
+    the true prior's histogram is inside with probability `confidence` (Bonferroni over the bins;
+    Wilson rather than the normal interval stays sound for the near-empty bins of many draws); a
     linear-fractional program over the prior's weights on a grid of p, solved as a linear program
     (Charnes-Cooper);
   * point: the values under the nonparametric maximum-likelihood prior (EM, Laird 1978), one member
@@ -62,19 +63,23 @@ def count_histogram(probability: np.ndarray, draws: np.ndarray) -> tuple[np.ndar
 def fit_prior(pairs: np.ndarray, counts: np.ndarray, grid: np.ndarray, max_iterations: int = 100_000,
               tolerance: float = 1e-10) -> tuple[np.ndarray, dict]:
     """(G,) prior weights on `grid`: the NPMLE of p's distribution over the cells, by EM until the mean
-    log-likelihood per cell gains less than `tolerance` in an iteration; and {iterations, log_likelihood}."""
+    log-likelihood per cell gains less than `tolerance` in an iteration; and {iterations, log_likelihood,
+    converged} (converged False: `max_iterations` ran out first)."""
     likelihood = _binomial_pmf(pairs[:, 1, None], pairs[:, 0, None], grid[None])  # (U, G)
     weight = np.full(len(grid), 1.0 / len(grid))
     share = counts / counts.sum()
-    previous = -np.inf
+    previous, converged = -np.inf, False
     for iteration in range(1, max_iterations + 1):
         mixture = likelihood @ weight  # (U,)
         value = float(share @ np.log(np.maximum(mixture, 1e-300)))
         if value - previous < tolerance:
+            converged = True
             break
         previous = value
         weight = weight * (likelihood.T @ (share / np.maximum(mixture, 1e-300)))
-    return weight, {"iterations": iteration, "log_likelihood": value * float(counts.sum())}
+    if not converged:  # the weights are one update past `value`: score them
+        value = float(share @ np.log(np.maximum(likelihood @ weight, 1e-300)))
+    return weight, {"iterations": iteration, "log_likelihood": value * float(counts.sum()), "converged": converged}
 
 
 def _ratio_bounds(numerator: np.ndarray, denominator: np.ndarray, a_ub: np.ndarray, b_ub: np.ndarray) -> list[float]:
@@ -93,7 +98,7 @@ def _ratio_bounds(numerator: np.ndarray, denominator: np.ndarray, a_ub: np.ndarr
                              "a higher confidence or a finer grid widens the set")
         if not result.success:
             raise RuntimeError(f"label_ceiling: the bound's linear program failed: {result.message}")
-        bounds.append(sign * float(result.fun))
+        bounds.append(min(max(sign * float(result.fun), 0.0), 1.0))  # a ratio of shares: [0, 1]
     return bounds
 
 
@@ -108,7 +113,8 @@ def split_half(probability: np.ndarray, draws: np.ndarray, threshold: float = 0.
     Given k stable draws of K, the stable draws in one half are hypergeometric, so the expected
     agreement and stable-class IoU of the two half-labellings (k_half / (K // 2) >= threshold) follow
     from the counts exactly, with no prior: a measured check of `label_ceiling`'s
-    `between_labellings` at K' = K // 2. Cells with an odd K leave one draw out of both halves.
+    `between_labellings` at K' = K // 2, though not an independent one: K-draw counts fix this
+    figure exactly, so every prior that fits them agrees with it. Cells with an odd K leave one draw out of both halves.
     Returns {"half_draws", "iou", "agreement", "cells"} (expectations over the random splits).
     """
     pairs, counts = count_histogram(probability, draws)
@@ -176,9 +182,11 @@ def label_ceiling(probability: np.ndarray, draws: np.ndarray, fresh_draws: tuple
     cells_with = {int(k): int(counts[pairs[:, 0] == k].sum()) for k in np.unique(pairs[:, 0])}
     total = np.array([cells_with[int(k)] for k in every[:, 0]], np.float64)
     expected = total[:, None] * _binomial_pmf(every[:, 1, None], every[:, 0, None], grid[None])  # (bins, G)
-    slack = z * np.sqrt(np.maximum(bins * (1.0 - bins / total), 1.0))
+    # The Wilson score interval of each bin's share, as counts.
+    centre = (bins + z * z / 2) / (total + z * z)
+    half_width = z / (total + z * z) * np.sqrt(bins * (total - bins) / total + z * z / 4)
     a_ub = np.vstack([expected, -expected])
-    b_ub = np.concatenate([bins + slack, -(bins - slack)])
+    b_ub = np.concatenate([total * (centre + half_width), -total * np.maximum(centre - half_width, 0.0)])
 
     def stable_label(k_draws: int) -> np.ndarray:  # (G,) P(a K'-draw label says stable | p)
         k = np.arange(k_draws + 1)
