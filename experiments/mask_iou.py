@@ -177,23 +177,20 @@ def main(argv: list[str] | None = None) -> int:
     geometric = samples.geometric
     groups = {"all": np.ones(len(samples), bool)} | {
         str(source): samples.source == source for source in sorted(set(samples.source.tolist()))}
-    table = {}
-    for group, rows in groups.items():
-        cells = geometric & rows[:, None, None]
-        table[group] = {label: {mask: classification(masks[mask], labels[label], cells) for mask in MASKS}
-                        for label in LABELS}
+    group_cells = {group: geometric & rows[:, None, None] for group, rows in groups.items()}  # (M, L, W) each
+    table = {group: {label: {mask: classification(masks[mask], labels[label], cells) for mask in MASKS}
+                     for label in LABELS} for group, cells in group_cells.items()}
     # The learned mask's operating points: a higher threshold trades recall for fewer false-stable cells.
     sweep = {f"{value:g}": {label: classification((probability_learned >= value) & geometric, labels[label], geometric)
                             for label in LABELS} for value in args.sweep}
     sweep_by_source = {group: {f"{value:g}": classification((probability_learned >= value) & geometric,
-                                                            labels["denoised"], geometric & rows[:, None, None])
-                               for value in args.sweep} for group, rows in groups.items() if group != "all"}
+                                                            labels["denoised"], cells)
+                               for value in args.sweep} for group, cells in group_cells.items() if group != "all"}
     # What an oracle knowing each cell's true probability can be expected to score against these
     # labels: the expected ceiling of every IoU above (`label_noise`).
     draws_per_cell = np.broadcast_to(samples.num_draws[:, None, None], geometric.shape)
-    ceiling = {group: label_noise.label_ceiling(samples.probability[geometric & rows[:, None, None]],
-                                                draws_per_cell[geometric & rows[:, None, None]])
-               for group, rows in groups.items() if np.any(geometric & rows[:, None, None]) and min(draws) >= 2}
+    ceiling = {group: label_noise.label_ceiling(samples.probability[cells], draws_per_cell[cells])
+               for group, cells in group_cells.items() if cells.any() and min(draws) >= 2}
     # Measured, no prior: two labellings of half the draws each, from the same counts.
     split = label_noise.split_half(samples.probability[geometric], draws_per_cell[geometric]) \
         if len(draws) == 1 and min(draws) >= 2 else None

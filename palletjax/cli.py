@@ -191,7 +191,6 @@ def relabel(args: argparse.Namespace) -> int:
         raise ValueError("--out must be another folder than --data (a relabelled sample has the same identity)")
 
     import jax
-    import numpy as np
     from tqdm import tqdm
 
     from palletjax import dataset
@@ -203,7 +202,18 @@ def relabel(args: argparse.Namespace) -> int:
     if not source.shards:
         raise ValueError(f"--data {args.data} holds no samples")
     # Every shard checked before any physics runs: checksums, recorded configs.
-    tasks, labellers = [], {}
+    labellers = {}
+
+    def labeller_for(env_config, physics_config):  # one Labeller (and its compiled programs) per config
+        if (env_config, physics_config) not in labellers:
+            labellers[env_config, physics_config] = Labeller(env_config, physics_config, devices=args.devices)
+        return labellers[env_config, physics_config]
+
+    def history_of(meta: dict) -> list:  # earlier relabel records (one dict before they became a list)
+        history = meta.get("relabel") or []
+        return history if isinstance(history, list) else [history]
+
+    tasks = []
     for number, entry in enumerate(source.shards):
         meta = entry.get("meta", {})
         if "env" not in meta or "physics" not in meta:
@@ -223,18 +233,14 @@ def relabel(args: argparse.Namespace) -> int:
                              f"palletjax's EnvConfig and PhysicsConfig ({error})") from error
         if args.add:  # pooling needs the cells the stored labels simulated: planned before any physics
             samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
-            labeller = labellers.setdefault((env_config, physics_config),
-                                            Labeller(env_config, physics_config, devices=args.devices))
-            planned = labeller.plan(dataset.states_from_samples(samples, env_config), samples.box_dims).simulate
-            dataset.check_same_cells(np.asarray(planned), samples.simulated, entry["file"])
+            dataset.check_planned_cells(labeller_for(env_config, physics_config), samples, env_config, entry["file"])
         tasks.append((number, entry, meta, env_config, physics_config))  # arrays read again below: no hoard
     target = dataset.Dataset(args.out)
     done = target.hashes()  # checks the output's shards; a rerun skips the shards already written
     wanted = {"from": os.path.abspath(args.data), "draws": args.draws, "add": args.add, "seed": args.seed,
               "pairs_per_call": args.pairs_per_call}
     for entry in target.shards:
-        history = entry.get("meta", {}).get("relabel") or [{}]
-        last = (history if isinstance(history, list) else [history])[-1]
+        last = (history_of(entry.get("meta", {})) or [{}])[-1]
         if {name: last.get(name) for name in wanted} != wanted:
             raise ValueError(f"--out {args.out} holds shard {entry['file']} relabelled with "
                              f"{ {name: last.get(name) for name in wanted} }, not {wanted}: use another --out")
@@ -246,8 +252,7 @@ def relabel(args: argparse.Namespace) -> int:
             if set(arrays["sample_hash"].tolist()) <= done:
                 bar.update(int(entry["num_samples"]))
                 continue
-            labeller = labellers.setdefault((env_config, physics_config),
-                                            Labeller(env_config, physics_config, devices=args.devices))
+            labeller = labeller_for(env_config, physics_config)
             samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
             # The shard's checksum keys its draws too: relabelling a relabelled shard with the same
             # seed draws afresh, so pooled draws never repeat.
@@ -257,10 +262,8 @@ def relabel(args: argparse.Namespace) -> int:
             rollouts += int(samples.simulated.sum()) * args.draws
             info = {**wanted, "shard": entry["file"], "draws_total": sorted(set(relabelled.num_draws.tolist())),
                     "device": jax.devices()[0].device_kind}
-            history = meta.get("relabel", [])
-            history = history if isinstance(history, list) else [history]
             written += target.append(relabelled, env_config, {
-                **meta, "physics": dataclasses.asdict(physics_config), "relabel": [*history, info]})
+                **meta, "physics": dataclasses.asdict(physics_config), "relabel": [*history_of(meta), info]})
             summary.append(dataset.summarize(relabelled))
     elapsed = time.perf_counter() - start
     draws = sorted(set(target.load().num_draws.tolist())) if len(target) else []

@@ -583,6 +583,12 @@ def collect(
     return deduplicate(concatenate(parts))
 
 
+def check_planned_cells(labeller, samples: Samples, env_config: EnvConfig, where: str = "the samples") -> None:
+    """Raises ValueError unless `labeller.plan` would simulate the stored cells (pooling needs it); no physics."""
+    planned = labeller.plan(states_from_samples(samples, env_config), jnp.asarray(samples.box_dims)).simulate
+    check_same_cells(np.asarray(planned), samples.simulated, where)
+
+
 def check_same_cells(simulated: np.ndarray, stored: np.ndarray, where: str = "the samples") -> None:
     """Raises ValueError unless a labeller's (M, L, W) simulated cells are the stored ones (pooling needs it)."""
     differ = np.nonzero(np.any(simulated != stored, axis=(1, 2)))[0]
@@ -623,10 +629,10 @@ def relabel(
         raise ValueError(f"pairs_per_call must be >= 1, got {pairs_per_call}")
     if len(samples) == 0:
         return samples
+    planned = hasattr(labeller, "plan")
+    if add and planned:  # the cells to simulate are known before any physics runs
+        check_planned_cells(labeller, samples, env_config)
     states = states_from_samples(samples, env_config)
-    if add and hasattr(labeller, "plan"):  # the cells to simulate are known before any physics runs
-        planned = np.asarray(labeller.plan(states, jnp.asarray(samples.box_dims)).simulate)
-        check_same_cells(planned, samples.simulated)
     probability, simulated, fresh_draws = [], [], 0
     for begin in range(0, len(samples), pairs_per_call):
         index = np.arange(begin, min(begin + pairs_per_call, len(samples)))
@@ -640,7 +646,8 @@ def relabel(
     if not add:
         return samples.replace(probability=fresh.astype(np.float32), simulated=fresh_simulated,
                                num_draws=np.full(len(samples), fresh_draws, np.int32))
-    check_same_cells(fresh_simulated, samples.simulated)
+    if not planned:  # a labeller without `plan`: its cells are known only now
+        check_same_cells(fresh_simulated, samples.simulated)
     stored = samples.num_draws[:, None, None].astype(np.float64)
     pooled = (samples.probability * stored + fresh * fresh_draws) / (stored + fresh_draws)
     return samples.replace(probability=pooled.astype(np.float32), num_draws=samples.num_draws + fresh_draws)

@@ -60,13 +60,15 @@ def count_histogram(probability: np.ndarray, draws: np.ndarray) -> tuple[np.ndar
     return np.unique(np.stack([draws, rounded.astype(np.int64)], axis=-1), axis=0, return_counts=True)
 
 
-def fit_prior(pairs: np.ndarray, counts: np.ndarray, grid: np.ndarray, max_iterations: int = 100_000,
+def fit_prior(likelihood: np.ndarray, counts: np.ndarray, max_iterations: int = 100_000,
               tolerance: float = 1e-10) -> tuple[np.ndarray, dict]:
-    """(G,) prior weights on `grid`: the NPMLE of p's distribution over the cells, by EM until the mean
-    log-likelihood per cell gains less than `tolerance` in an iteration; and {iterations, log_likelihood,
-    converged} (converged False: `max_iterations` ran out first)."""
-    likelihood = _binomial_pmf(pairs[:, 1, None], pairs[:, 0, None], grid[None])  # (U, G)
-    weight = np.full(len(grid), 1.0 / len(grid))
+    """(G,) prior weights on a grid of p: the NPMLE of p's distribution over the cells, by EM until the
+    mean log-likelihood per cell gains less than `tolerance` in an iteration; and {iterations,
+    log_likelihood, converged} (converged False: `max_iterations` ran out first).
+
+    likelihood: (U, G) P(count u | grid point g); counts: (U,) cells with each count.
+    """
+    weight = np.full(likelihood.shape[1], 1.0 / likelihood.shape[1])
     share = counts / counts.sum()
     previous, converged = -np.inf, False
     for iteration in range(1, max_iterations + 1):
@@ -169,7 +171,8 @@ def label_ceiling(probability: np.ndarray, draws: np.ndarray, fresh_draws: tuple
         raise ValueError(f"label_ceiling: confidence must be in (0, 1), got {confidence}")
     pairs, counts = count_histogram(probability, draws)
     grid = np.linspace(0.0, 1.0, grid_points)
-    weight, fit = fit_prior(pairs, counts, grid)
+    likelihood = _binomial_pmf(pairs[:, 1, None], pairs[:, 0, None], grid[None])  # (U, G)
+    weight, fit = fit_prior(likelihood, counts)
     oracle = (grid >= threshold).astype(np.float64)  # (G,)
 
     # The priors that fit: every (K, k) bin's expected count within z standard errors of its count,
@@ -179,7 +182,7 @@ def label_ceiling(probability: np.ndarray, draws: np.ndarray, fresh_draws: tuple
     observed_count = {(int(a), int(b)): int(c) for (a, b), c in zip(pairs, counts)}
     bins = np.array([observed_count.get((int(a), int(b)), 0) for a, b in every], np.float64)
     z = float(norm.ppf(1.0 - (1.0 - confidence) / (2 * len(every))))
-    cells_with = {int(k): int(counts[pairs[:, 0] == k].sum()) for k in np.unique(pairs[:, 0])}
+    cells_with = {int(k): int(counts[pairs[:, 0] == k].sum()) for k in present}
     total = np.array([cells_with[int(k)] for k in every[:, 0]], np.float64)
     expected = total[:, None] * _binomial_pmf(every[:, 1, None], every[:, 0, None], grid[None])  # (bins, G)
     # The Wilson score interval of each bin's share, as counts.
@@ -207,7 +210,7 @@ def label_ceiling(probability: np.ndarray, draws: np.ndarray, fresh_draws: tuple
                                  "agreement_bounds": agreement}
 
     # Against the given labels: each cell's posterior under the NPMLE prior.
-    posterior = _binomial_pmf(pairs[:, 1, None], pairs[:, 0, None], grid[None]) * weight
+    posterior = likelihood * weight
     posterior /= np.maximum(posterior.sum(axis=1, keepdims=True), 1e-300)
     says_stable = posterior @ oracle  # (U,)
     labelled = pairs[:, 1] >= threshold * pairs[:, 0] - 1e-9
