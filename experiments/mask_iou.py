@@ -5,7 +5,8 @@ On the held-out (validation, split by episode) samples of one or more datasets w
 the same geometric cells:
   * support: the paper's 60/80/95 % support rule (its HeuristicsMask);
   * com: the centre of mass strictly inside the support hull (the PCT / GOPT check);
-  * learned: the U-Net of a `palletjax train-mask` run, probability >= --threshold.
+  * learned: the U-Net of a `palletjax train-mask` run, probability >= --threshold (`--symmetries`: its
+    prediction averaged over the pallet's 8 symmetries, test-time augmentation);
 against two kinds of labels:
   * denoised: stability probability >= 0.5 over the dataset's K draws (K >= 16 intended);
   * single-draw: one Bernoulli(probability) draw per cell, standing in for the paper's one physics
@@ -61,16 +62,24 @@ def analytic_masks(samples: dataset.Samples, height_limit: int, batch_size: int 
     return {"support": np.concatenate(support), "com": np.concatenate(com)}
 
 
-def learned_probability(model: mask_model.MaskModel, params, samples: dataset.Samples, batch_size: int = 512):
-    """(M, L, W) float32 predicted stability probability."""
+def learned_probability(model: mask_model.MaskModel, params, samples: dataset.Samples, batch_size: int = 512,
+                        symmetric: bool = False) -> np.ndarray:
+    """(M, L, W) float32 predicted stability probability; `symmetric`: averaged over the pallet's
+    symmetries (`mask_model.symmetric_probability`, 8 forward passes on a square pallet)."""
     model.config.check_boxes(samples.box_dims, "the samples' box_dims")
     predict = jax.jit(model.predict)
-    out = []
-    for begin in range(0, len(samples), batch_size):
-        index = np.minimum(np.arange(begin, begin + batch_size), len(samples) - 1)
-        p = predict(params, jnp.asarray(samples.heightmap[index]), jnp.asarray(samples.box_dims[index]))
-        out.append(np.asarray(p)[: min(batch_size, len(samples) - begin)])
-    return np.concatenate(out)
+
+    def predict_all(heightmaps: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        out = []
+        for begin in range(0, len(heightmaps), batch_size):
+            index = np.minimum(np.arange(begin, begin + batch_size), len(heightmaps) - 1)  # one shape: one trace
+            p = predict(params, jnp.asarray(heightmaps[index]), jnp.asarray(boxes[index]))
+            out.append(np.asarray(p)[: min(batch_size, len(heightmaps) - begin)])
+        return np.concatenate(out)
+
+    if symmetric:
+        return mask_model.symmetric_probability(predict_all, samples.heightmap, samples.box_dims, samples.geometric)
+    return predict_all(samples.heightmap, samples.box_dims)
 
 
 def classification(predicted: np.ndarray, truth: np.ndarray, cells: np.ndarray) -> dict:
@@ -119,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threshold", type=float, default=0.5, help="learned mask: probability >= this")
     parser.add_argument("--sweep", type=float, nargs="*", default=[0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9],
                         help="also score the learned mask at these thresholds (its operating points), all samples")
+    parser.add_argument("--symmetries", action="store_true",
+                        help="learned mask: average its prediction over the pallet's mirror images and transposes")
     parser.add_argument("--seed", type=int, default=0, help="key of the single-draw labels")
     parser.add_argument("--exclude-seen", nargs="*", default=[], metavar="DATA",
                         help="drop samples whose heightmap and box one of these datasets holds (the training data)")
@@ -167,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"note: labels use K = {draws} draws; denoised labels want K >= 16", file=sys.stderr)
 
     masks = analytic_masks(samples, height_limit)
-    probability_learned = learned_probability(model, params, samples)
+    probability_learned = learned_probability(model, params, samples, symmetric=args.symmetries)
     masks["learned"] = (probability_learned >= args.threshold) & samples.geometric
     labels = {
         "denoised": samples.probability >= 0.5,
@@ -225,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
         "label_ceiling": ceiling, "label_split_half": split, "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
         "samples": len(samples), "excluded_as_seen": excluded, "geometric_cells": int(geometric.sum()), "num_draws": draws,
         "split": args.split, "validation_fraction": fraction, "threshold": args.threshold,
-        "data": [os.path.abspath(d) for d in args.data], "run": os.path.abspath(args.run),
+        "symmetries": args.symmetries, "data": [os.path.abspath(d) for d in args.data], "run": os.path.abspath(args.run),
         "model": model.config.to_json(), "device": jax.devices()[0].device_kind,
         "paper": {"learned_iou": 0.892, "heuristic_iou": 0.766},
     }

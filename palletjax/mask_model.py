@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import math
 import time
 from typing import Any, Callable, NamedTuple
@@ -415,6 +416,48 @@ def mirror_samples(heightmap: np.ndarray, box_dims: np.ndarray, probability: np.
             heightmap[i], probability[i], geometric[i] = heightmap[i].T, probability[i].T, geometric[i].T
             box_dims[i, :2] = box_dims[i, 1::-1]
     return heightmap, box_dims, probability, geometric
+
+
+def unmirror_planes(planes: np.ndarray, box_dims: np.ndarray, flip: np.ndarray) -> np.ndarray:
+    """The inverse of `mirror_samples` for per-corner-cell planes, host-side.
+
+    Args:
+      planes: (B, L, W) per corner cell of the moved samples (say, a prediction on them).
+      box_dims: (B, 3) the original (unmoved) oriented dims; flip: (B, 3) bool, as given to `mirror_samples`.
+    Returns: (B, L, W) the planes in the original frame. Mirroring is its own inverse and the two
+    mirrors commute, so undoing (mirror x, mirror y, then transpose) is: transpose, then both mirrors.
+    """
+    planes = planes.copy()
+    for i in np.nonzero(flip[:, 2])[0]:  # square pallets only (`mirror_samples` refuses others)
+        planes[i] = planes[i].T
+    no_transpose = flip.copy()
+    no_transpose[:, 2] = False
+    zeros = np.zeros(planes.shape, np.int32)
+    _, _, planes, _ = mirror_samples(zeros, box_dims, planes, zeros.astype(bool), no_transpose)
+    return planes
+
+
+def pallet_symmetries(length: int, width: int) -> np.ndarray:
+    """(S, 3) bool: every symmetry `mirror_samples` applies, identity first (8 on a square pallet, else 4)."""
+    flips = np.array(list(itertools.product((False, True), repeat=3)), bool)
+    return flips if length == width else flips[~flips[:, 2]]
+
+
+def symmetric_probability(predict, heightmaps: np.ndarray, boxes: np.ndarray, geometric: np.ndarray) -> np.ndarray:
+    """(B, L, W) float32: a prediction averaged over the pallet's symmetries (test-time augmentation).
+
+    predict: (heightmaps (B, L, W), boxes (B, 3)) -> (B, L, W) probability, host arrays in and out.
+    The physics is symmetric, so each moved sample's prediction, moved back, is an estimate of the
+    same cells' probability; their mean is an ensemble of S views for S times the inference cost.
+    """
+    total = np.zeros(heightmaps.shape, np.float64)
+    flips = pallet_symmetries(*heightmaps.shape[1:])
+    for flip in flips:
+        flip = np.broadcast_to(flip, (len(heightmaps), 3))
+        zeros = np.zeros(heightmaps.shape, np.float32)
+        moved_h, moved_d, _, _ = mirror_samples(heightmaps, boxes, zeros, geometric, flip)
+        total += unmirror_planes(np.asarray(predict(moved_h, moved_d), np.float32), boxes, flip)
+    return (total / len(flips)).astype(np.float32)
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:

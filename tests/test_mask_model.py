@@ -188,6 +188,40 @@ def test_mirrored_samples_carry_the_labels_of_the_mirrored_scene(grid):
             assert not np.array_equal(moved_h[0], heightmap) or not np.array_equal(moved_d[0], dims)
 
 
+@pytest.mark.parametrize("grid", [(8, 8), (8, 7)])
+def test_unmirror_planes_inverts_mirror_samples_and_symmetric_average_keeps_a_symmetric_rule(grid):
+    config = EnvConfig(pallet_length=grid[0], pallet_width=grid[1], height_limit=8, box_sizes=((3, 2, 2),),
+                       box_counts=(1,))
+    rng = np.random.default_rng(7)
+    heightmaps = rng.integers(0, 4, (3, *grid)).astype(np.int32)
+    boxes = np.array([[3, 2, 2], [2, 3, 1], [1, 2, 3]], np.int32)
+    geometric = np.stack([np.asarray(geometry.placement_features(jnp.asarray(h), jnp.asarray(d), config).geometric)
+                          for h, d in zip(heightmaps, boxes)])
+    planes = np.where(geometric, rng.random((3, *grid)), 0.0).astype(np.float32)  # 0 where infeasible
+    flips = mask_model.pallet_symmetries(*grid)
+    assert len(flips) == (8 if grid[0] == grid[1] else 4) and not flips[0].any()
+    for flip in flips:
+        flip = np.broadcast_to(flip, (3, 3))
+        _, _, moved, _ = mask_model.mirror_samples(heightmaps, boxes, planes, geometric, flip)
+        np.testing.assert_array_equal(mask_model.unmirror_planes(moved, boxes, flip), planes, err_msg=str(flip[0]))
+    # The CoM rule is exactly symmetric, so averaging it over the symmetries changes nothing; a
+    # predictor that prefers low x is not, and its average is.
+    com = jax.jit(jax.vmap(lambda h, d: (lambda f: f.com_inside & f.geometric)(geometry.placement_features(h, d, config))))
+
+    def com_rule(h, d):
+        return np.asarray(com(jnp.asarray(h), jnp.asarray(d)), np.float32)
+
+    expected = com_rule(heightmaps, boxes)
+    assert 0 < expected[geometric].mean() < 1
+    np.testing.assert_array_equal(mask_model.symmetric_probability(com_rule, heightmaps, boxes, geometric), expected)
+
+    def low_x(h, d):
+        return np.broadcast_to(np.arange(grid[0], dtype=np.float32)[None, :, None] == 0, h.shape).astype(np.float32)
+
+    averaged = mask_model.symmetric_probability(low_x, heightmaps, boxes, geometric)
+    assert not np.array_equal(averaged[geometric], low_x(heightmaps, boxes)[geometric])
+
+
 # -- loss and metrics ------------------------------------------------------------------------------
 
 
