@@ -9,7 +9,8 @@
 3. `palletjax train-mask --data OUT/train --out OUT/run` (the paper's 4 input planes) and, unless
    `--extra-inputs` is given empty, the same with those extra planes into OUT/run_extra.
 4. `experiments/mask_iou.py` on all of OUT/eval for each run: support rule, CoM rule and the learned
-   mask against single-draw and denoised labels; OUT/mask_iou.json (and mask_iou_extra.json), pictures.
+   mask against single-draw and denoised labels; OUT/mask_iou.json (and mask_iou_extra.json), pictures;
+   the learned mask averaged over the pallet's symmetries too (OUT/mask_iou_symmetries.json, ...).
 
 The same as running `palletjax collect` six times and then the two commands, except that each K's
 labeller is compiled once (MJX compiles take most of a small run). The steps can run apart, say
@@ -174,10 +175,12 @@ def main(argv: list[str] | None = None) -> int:
         if code != 0:
             raise SystemExit(f"train-mask {' '.join(extra)} failed with status {code}")
         atomic_write_json(summary_path, summary)
-        mask_iou.main(["--data", os.path.join(args.out, "eval"), "--run", run, "--split", "all",
-                       "--exclude-seen", os.path.join(args.out, "train"),
-                       "--out", os.path.join(args.out, f"mask_iou{suffix}.json"),
+        scoring = ["--data", os.path.join(args.out, "eval"), "--run", run, "--split", "all",
+                   "--exclude-seen", os.path.join(args.out, "train")]
+        mask_iou.main([*scoring, "--out", os.path.join(args.out, f"mask_iou{suffix}.json"),
                        "--picture", os.path.join(args.out, f"mask_iou{suffix}.png")])
+        # the same network averaged over the pallet's 8 symmetries (8 forward passes a sample)
+        mask_iou.main([*scoring, "--symmetries", "--out", os.path.join(args.out, f"mask_iou{suffix}_symmetries.json")])
     return 0
 
 

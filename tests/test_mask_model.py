@@ -397,9 +397,10 @@ def test_mask_pipeline_trains_and_scores_data_labelled_elsewhere(tmp_path):
     # The network, learning rate and batch size of the train-mask test: its compiled steps are reused.
     assert pipeline.main(["--out", str(out), "--collect", "--epochs", "1", "--batch-size", "2", "--lr", "3e-3",
                           "--features", "16", "32", "--extra-inputs", "support", "slack"]) == 0
-    for name, extra in (("mask_iou.json", []), ("mask_iou_extra.json", ["support", "slack"])):
-        report = json.load(open(out / name))
-        assert report["excluded_as_seen"] == seen and report["samples"] == len(held_out) - seen
-        assert report["model"]["extra_inputs"] == extra
+    for name, extra in (("mask_iou", []), ("mask_iou_extra", ["support", "slack"])):
+        for symmetries in (False, True):
+            report = json.load(open(out / (name + ("_symmetries" if symmetries else "") + ".json")))
+            assert report["excluded_as_seen"] == seen and report["samples"] == len(held_out) - seen
+            assert report["model"]["extra_inputs"] == extra and report["symmetries"] == symmetries
     assert json.load(open(out / "pipeline-train-mask.json"))["collections"] == []
 
