@@ -449,6 +449,7 @@ def symmetric_probability(predict, heightmaps: np.ndarray, boxes: np.ndarray, ge
     predict: (heightmaps (B, L, W), boxes (B, 3)) -> (B, L, W) probability, host arrays in and out.
     The physics is symmetric, so each moved sample's prediction, moved back, is an estimate of the
     same cells' probability; their mean is an ensemble of S views for S times the inference cost.
+    Only cells on `geometric` (B, L, W) are meaningful: corners past L - l or W - w come back 0.
     """
     total = np.zeros(heightmaps.shape, np.float64)
     flips = pallet_symmetries(*heightmaps.shape[1:])
