@@ -20,6 +20,10 @@ side by side for a few samples.
 
     python experiments/mask_iou.py --data data/dbl data/hm data/random --run runs/mask0 \\
         --out experiments/results/mask_iou.json --picture experiments/results/mask_iou.png
+    # several networks, plain and averaged, on the same samples: the labels, analytic masks and label
+    # ceiling are computed once (mask_iou.json, mask_iou_extra.json and their _symmetries.json)
+    python experiments/mask_iou.py --data data/dbl --run runs/mask0 runs/mask_extra \\
+        --out mask_iou.json mask_iou_extra.json --views plain symmetric
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +44,9 @@ from palletjax.types import EnvConfig
 
 MASKS = ("support", "com", "learned")
 LABELS = ("denoised", "single_draw")
+VIEWS = ("plain", "symmetric")
+THRESHOLD = 0.5  # the learned mask: probability >= this
+SWEEP = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)  # its operating points, also scored
 
 
 def analytic_masks(samples: dataset.Samples, height_limit: int, batch_size: int = 512) -> dict[str, np.ndarray]:
@@ -118,98 +127,105 @@ def draw_picture(path: str, samples, probability, masks, learned, count: int) ->
     plt.close(figure)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--data", nargs="+", required=True, help="dataset folders (one per policy, or mixed)")
-    parser.add_argument("--run", required=True, help="a `palletjax train-mask` output folder")
-    parser.add_argument("--split", choices=("validation", "train", "all"), default="validation")
-    parser.add_argument("--validation-fraction", type=float, default=None,
-                        help="default: the one the run was trained with")
-    parser.add_argument("--threshold", type=float, default=0.5, help="learned mask: probability >= this")
-    parser.add_argument("--sweep", type=float, nargs="*", default=[0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9],
-                        help="also score the learned mask at these thresholds (its operating points), all samples")
-    parser.add_argument("--symmetries", action="store_true",
-                        help="learned mask: average its prediction over the pallet's mirror images and transposes")
-    parser.add_argument("--seed", type=int, default=0, help="key of the single-draw labels")
-    parser.add_argument("--exclude-seen", nargs="*", default=[], metavar="DATA",
-                        help="drop samples whose heightmap and box one of these datasets holds (the training data)")
-    parser.add_argument("--max-samples", type=int, default=None, help="score at most this many samples")
-    parser.add_argument("--picture", default=None, help="PNG of a few samples side by side")
-    parser.add_argument("--picture-samples", type=int, default=4)
-    parser.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                                                      "mask_iou.json"))
-    args = parser.parse_args(argv)
-    if not all(0.0 < value < 1.0 for value in [args.threshold, *args.sweep]):
-        raise SystemExit(f"--threshold and --sweep must lie in (0, 1), got {args.threshold} and {args.sweep}")
+class Reference(NamedTuple):
+    """What every learned mask is scored against on one sample set, computed once for any number of
+    networks and views: the labels, both analytic masks and the label-noise ceiling (the analytic
+    masks and the ceiling take most of a scoring run on a CPU). A NamedTuple, not a dataclass: the
+    scripts are loaded by path too (the tests), where a dataclass cannot resolve its module."""
 
-    model, params, saved = mask_model.load_trained(args.run)
-    fraction = args.validation_fraction
-    if fraction is None:
-        fraction = float(saved.get("extra", {}).get("validation_fraction", 0.1))
+    samples: dataset.Samples
+    labels: dict[str, np.ndarray]  # LABELS -> (M, L, W) bool
+    analytic: dict[str, np.ndarray]  # "support", "com" -> (M, L, W) bool
+    group_cells: dict[str, np.ndarray]  # "all" and each source -> (M, L, W) bool: geometric cells of its samples
+    ceiling: dict
+    split_half: dict | None
+    info: dict  # how the samples were chosen, for the report
+
+
+def load_samples(data: list[str], split: str, fraction: float | None, default_height: int, exclude_seen: list[str],
+                 max_samples: int | None, seed: int) -> tuple[dataset.Samples, int, int]:
+    """The samples to score, their height limit and how many were dropped as seen in training."""
     parts, heights = [], set()
-    for folder in args.data:
+    for folder in data:
         store = dataset.Dataset(folder)
         samples = store.load()
         if samples is None:
             continue
-        heights.add(store.height_limit or model.config.height_limit)
-        parts.append(samples if args.split == "all" else dataset.split(samples, args.split, fraction))
+        heights.add(store.height_limit or default_height)
+        parts.append(samples if split == "all" else dataset.split(samples, split, fraction))
     samples = dataset.concatenate(parts) if parts else None
     if samples is None or len(samples) == 0:
-        raise SystemExit(f"no {args.split} samples in {args.data}")
+        raise SystemExit(f"no {split} samples in {data}")
     if len(heights) != 1:
         raise SystemExit(f"the datasets have different height limits {sorted(heights)}")
     excluded = 0
-    if args.exclude_seen:
+    if exclude_seen:
         seen = set()
-        for folder in args.exclude_seen:
+        for folder in exclude_seen:
             if not os.path.exists(os.path.join(folder, dataset.INDEX_NAME)):
                 raise SystemExit(f"--exclude-seen {folder}: not a dataset (no {dataset.INDEX_NAME})")
             other = dataset.Dataset(folder).load()
             seen.update(dataset.model_input_keys(other) if other is not None else ())
         samples, excluded = dataset.without_inputs(samples, seen)
         if len(samples) == 0:
-            raise SystemExit(f"every sample of {args.data} is in {args.exclude_seen}")
-    if args.max_samples is not None and len(samples) > args.max_samples:
-        samples = samples.take(np.random.default_rng(args.seed).choice(len(samples), args.max_samples, replace=False))
+            raise SystemExit(f"every sample of {data} is in {exclude_seen}")
+    if max_samples is not None and len(samples) > max_samples:
+        samples = samples.take(np.random.default_rng(seed).choice(len(samples), max_samples, replace=False))
     (height_limit,) = heights
+    return samples, height_limit, excluded
+
+
+def make_reference(samples: dataset.Samples, height_limit: int, seed: int, info: dict) -> Reference:
+    """Labels (denoised; single-draw from key `seed`), analytic masks and label ceiling of `samples`."""
     draws = sorted(set(samples.num_draws.tolist()))
     if min(draws) < 16:
         print(f"note: labels use K = {draws} draws; denoised labels want K >= 16", file=sys.stderr)
-
-    masks = analytic_masks(samples, height_limit)
-    probability_learned = learned_probability(model, params, samples, symmetric=args.symmetries)
-    masks["learned"] = (probability_learned >= args.threshold) & samples.geometric
     labels = {
         "denoised": samples.probability >= 0.5,
-        "single_draw": np.asarray(jax.random.uniform(jax.random.PRNGKey(args.seed), samples.probability.shape))
+        "single_draw": np.asarray(jax.random.uniform(jax.random.PRNGKey(seed), samples.probability.shape))
         < samples.probability,
     }
     geometric = samples.geometric
     groups = {"all": np.ones(len(samples), bool)} | {
         str(source): samples.source == source for source in sorted(set(samples.source.tolist()))}
     group_cells = {group: geometric & rows[:, None, None] for group, rows in groups.items()}  # (M, L, W) each
-    table = {group: {label: {mask: classification(masks[mask], labels[label], cells) for mask in MASKS}
-                     for label in LABELS} for group, cells in group_cells.items()}
-    # The learned mask's operating points: a higher threshold trades recall for fewer false-stable cells.
-    sweep = {f"{value:g}": {label: classification((probability_learned >= value) & geometric, labels[label], geometric)
-                            for label in LABELS} for value in args.sweep}
-    sweep_by_source = {group: {f"{value:g}": classification((probability_learned >= value) & geometric,
-                                                            labels["denoised"], cells)
-                               for value in args.sweep} for group, cells in group_cells.items() if group != "all"}
     # What an oracle knowing each cell's true probability can be expected to score against these
-    # labels: the expected ceiling of every IoU above (`label_noise`).
+    # labels: the expected ceiling of every IoU (`label_noise`).
     draws_per_cell = np.broadcast_to(samples.num_draws[:, None, None], geometric.shape)
     ceiling = {group: label_noise.label_ceiling(samples.probability[cells], draws_per_cell[cells])
                for group, cells in group_cells.items() if cells.any() and min(draws) >= 2}
     # Measured, no prior: two labellings of half the draws each, from the same counts.
-    split = label_noise.split_half(samples.probability[geometric], draws_per_cell[geometric]) \
+    split_half = label_noise.split_half(samples.probability[geometric], draws_per_cell[geometric]) \
         if len(draws) == 1 and min(draws) >= 2 else None
+    return Reference(samples=samples, labels=labels, analytic=analytic_masks(samples, height_limit),
+                     group_cells=group_cells, ceiling=ceiling, split_half=split_half,
+                     info={**info, "samples": len(samples), "geometric_cells": int(geometric.sum()), "num_draws": draws})
+
+
+def score(reference: Reference, run: str, symmetric: bool, threshold: float, sweep_thresholds: Sequence[float],
+          out: str, picture: str | None = None, picture_samples: int = 4, model_and_params=None) -> dict:
+    """Scores the learned mask of `run` (averaged over the pallet's symmetries if `symmetric`) with
+    both analytic masks on `reference`; writes the report to `out` (and a picture), prints a table."""
+    model, params, _ = model_and_params or mask_model.load_trained(run)
+    samples, labels, geometric = reference.samples, reference.labels, reference.samples.geometric
+    probability_learned = learned_probability(model, params, samples, symmetric=symmetric)
+    masks = {**reference.analytic, "learned": (probability_learned >= threshold) & geometric}
+    table = {group: {label: {mask: classification(masks[mask], labels[label], cells) for mask in MASKS}
+                     for label in LABELS} for group, cells in reference.group_cells.items()}
+    # The learned mask's operating points: a higher threshold trades recall for fewer false-stable cells.
+    sweep = {f"{value:g}": {label: classification((probability_learned >= value) & geometric, labels[label], geometric)
+                            for label in LABELS} for value in sweep_thresholds}
+    sweep_by_source = {group: {f"{value:g}": classification((probability_learned >= value) & geometric,
+                                                            labels["denoised"], cells)
+                               for value in sweep_thresholds}
+                       for group, cells in reference.group_cells.items() if group != "all"}
     calibration = mask_model.finalize_metrics(mask_model.metric_counts(
         jnp.asarray(probability_learned), jnp.asarray(samples.probability), jnp.asarray(geometric)))
 
-    print(f"{len(samples)} {args.split} samples ({excluded} dropped as seen), {int(geometric.sum())} geometric cells, "
-          f"K = {draws}")
+    info = reference.info
+    print(f"{run}{' (symmetry-averaged)' if symmetric else ''}: {info['samples']} {info['split']} samples "
+          f"({info['excluded_as_seen']} dropped as seen), {info['geometric_cells']} geometric cells, "
+          f"K = {info['num_draws']}")
     print(f"{'labels':12s} {'mask':8s} {'IoU':>7s} {'prec':>7s} {'recall':>7s} {'false-stable':>13s}")
     for label in LABELS:
         for mask in MASKS:
@@ -217,14 +233,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{label:12s} {mask:8s} {m['iou']:7.4f} {m['precision']:7.4f} {m['recall']:7.4f} "
                   f"{m['false_stable_rate']:13.4f}")
     print(f"learned calibration: ECE {calibration['ece']:.4f}")
-    c = ceiling.get("all")
+    c = reference.ceiling.get("all")
     if c is None:
-        print(f"label-noise ceiling: needs K >= 2 draws on every cell, the labels have K = {draws}")
+        print(f"label-noise ceiling: needs K >= 2 draws on every cell, the labels have K = {info['num_draws']}")
     else:
         print(f"label-noise ceiling (an oracle of the true probability) against these labels: IoU "
               f"{c['observed']['iou']:.4f}, false-stable {c['observed']['false_stable_rate']:.4f}; against fresh "
               "labels of " + ", ".join(f"K = {k}: {v['iou']:.4f} ({v['iou_bounds'][0]:.4f}-{v['iou_bounds'][1]:.4f})"
                                        for k, v in c["fresh"].items()))
+    split = reference.split_half
     if split is not None:
         print(f"two labellings of {split['half_draws']} draws each (split halves, measured): IoU {split['iou']:.4f}, "
               f"agreement {split['agreement']:.4f}")
@@ -233,18 +250,91 @@ def main(argv: list[str] | None = None) -> int:
         print(f"learned at threshold {value}: denoised IoU {m['iou']:.4f}, false-stable {m['false_stable_rate']:.4f}")
     report = {
         "table": table, "threshold_sweep": sweep, "threshold_sweep_by_source": sweep_by_source,
-        "label_ceiling": ceiling, "label_split_half": split, "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
-        "samples": len(samples), "excluded_as_seen": excluded, "geometric_cells": int(geometric.sum()), "num_draws": draws,
-        "split": args.split, "validation_fraction": fraction, "threshold": args.threshold,
-        "symmetries": args.symmetries, "data": [os.path.abspath(d) for d in args.data], "run": os.path.abspath(args.run),
+        "label_ceiling": reference.ceiling, "label_split_half": split,
+        "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
+        **info, "threshold": threshold, "symmetries": symmetric, "run": os.path.abspath(run),
         "model": model.config.to_json(), "device": jax.devices()[0].device_kind,
         "paper": {"learned_iou": 0.892, "heuristic_iou": 0.766},
     }
-    atomic_write_json(args.out, report)
-    print(f"written to {args.out}")
-    if args.picture:
-        draw_picture(args.picture, samples, samples.probability, masks, masks["learned"], args.picture_samples)
-        print(f"picture written to {args.picture}")
+    atomic_write_json(out, report)
+    print(f"written to {out}")
+    if picture:
+        draw_picture(picture, samples, samples.probability, masks, masks["learned"], picture_samples)
+        print(f"picture written to {picture}")
+    return report
+
+
+def prepare(data: list[str], split: str, fraction: float | None, default_height: int, exclude_seen: list[str],
+            max_samples: int | None = None, seed: int = 0) -> Reference:
+    """`load_samples` then `make_reference`: the reference of one scoring run, reusable for many networks."""
+    if fraction is None and split != "all":
+        raise ValueError(f"split {split!r} needs the validation fraction the runs were trained with")
+    samples, height_limit, excluded = load_samples(data, split, fraction, default_height, exclude_seen, max_samples,
+                                                   seed)
+    return make_reference(samples, height_limit, seed, {
+        "excluded_as_seen": excluded, "split": split, "validation_fraction": None if split == "all" else fraction,
+        "data": [os.path.abspath(d) for d in data]})
+
+
+def symmetries_path(out: str) -> str:
+    """Where the symmetry-averaged scores go next to `out`: mask_iou.json -> mask_iou_symmetries.json."""
+    stem, extension = os.path.splitext(out)
+    return f"{stem}_symmetries{extension or '.json'}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", nargs="+", required=True, help="dataset folders (one per policy, or mixed)")
+    parser.add_argument("--run", nargs="+", required=True,
+                        help="`palletjax train-mask` output folders, each scored on the same samples")
+    parser.add_argument("--split", choices=("validation", "train", "all"), default="validation")
+    parser.add_argument("--validation-fraction", type=float, default=None,
+                        help="default: the one the runs were trained with")
+    parser.add_argument("--threshold", type=float, default=THRESHOLD, help="learned mask: probability >= this")
+    parser.add_argument("--sweep", type=float, nargs="*", default=list(SWEEP),
+                        help="also score the learned mask at these thresholds (its operating points), all samples")
+    parser.add_argument("--views", nargs="+", choices=VIEWS, default=["plain"],
+                        help="plain: the network's prediction; symmetric: averaged over the pallet's mirror "
+                             "images and transposes, written to <out>_symmetries.json when both are asked for")
+    parser.add_argument("--symmetries", action="store_true", help="the same as --views symmetric")
+    parser.add_argument("--seed", type=int, default=0, help="key of the single-draw labels")
+    parser.add_argument("--exclude-seen", nargs="*", default=[], metavar="DATA",
+                        help="drop samples whose heightmap and box one of these datasets holds (the training data)")
+    parser.add_argument("--max-samples", type=int, default=None, help="score at most this many samples")
+    parser.add_argument("--picture", nargs="*", default=[], help="PNG of a few samples side by side, one per run")
+    parser.add_argument("--picture-samples", type=int, default=4)
+    parser.add_argument("--out", nargs="+", default=[os.path.join(os.path.dirname(os.path.abspath(__file__)),
+                                                                  "results", "mask_iou.json")],
+                        help="JSON report, one per run")
+    args = parser.parse_args(argv)
+    if not all(0.0 < value < 1.0 for value in [args.threshold, *args.sweep]):
+        raise SystemExit(f"--threshold and --sweep must lie in (0, 1), got {args.threshold} and {args.sweep}")
+    if len(args.out) != len(args.run) or len(args.picture) not in (0, len(args.run)):
+        raise SystemExit(f"--out needs one path per --run ({len(args.run)}), got {len(args.out)}; "
+                         f"--picture none or one per run, got {len(args.picture)}")
+    if args.symmetries and args.views != ["plain"]:
+        raise SystemExit(f"--symmetries is --views symmetric: give one of them, got --views {' '.join(args.views)}")
+    views = ["symmetric"] if args.symmetries else list(dict.fromkeys(args.views))
+
+    loaded = [mask_model.load_trained(run) for run in args.run]
+    fraction = args.validation_fraction
+    if fraction is None:
+        fractions = {float(saved.get("extra", {}).get("validation_fraction", 0.1)) for _, _, saved in loaded}
+        if len(fractions) > 1 and args.split != "all":
+            raise SystemExit(f"the runs were trained with validation fractions {sorted(fractions)}: "
+                             "give --validation-fraction, or score them apart")
+        (fraction, *_) = sorted(fractions)
+    reference = prepare(args.data, args.split, fraction, loaded[0][0].config.height_limit, args.exclude_seen,
+                        args.max_samples, args.seed)
+    # Every run's plain scores before any averaged ones (8 forward passes a sample): cut short, a
+    # run loses the averages first.
+    for view in views:
+        for index, (run, out) in enumerate(zip(args.run, args.out)):
+            symmetric = view == "symmetric"
+            score(reference, run, symmetric, args.threshold, args.sweep,
+                  symmetries_path(out) if symmetric and len(views) > 1 else out,
+                  picture=args.picture[index] if args.picture and view == views[0] else None,
+                  picture_samples=args.picture_samples, model_and_params=loaded[index])
     return 0
 
 

@@ -164,8 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     import mask_iou
 
     runs = {"": []} | ({"_extra": ["--extra-inputs", *args.extra_inputs]} if args.extra_inputs else {})
-    scoring = {suffix: ["--data", os.path.join(args.out, "eval"), "--run", os.path.join(args.out, "run" + suffix),
-                        "--split", "all", "--exclude-seen", os.path.join(args.out, "train")] for suffix in runs}
+    reference = None  # the held-out labels, analytic masks and label ceiling: computed once for every score
     for suffix, extra in runs.items():
         run = os.path.join(args.out, "run" + suffix)
         start = time.perf_counter()
@@ -177,13 +176,17 @@ def main(argv: list[str] | None = None) -> int:
         if code != 0:
             raise SystemExit(f"train-mask {' '.join(extra)} failed with status {code}")
         atomic_write_json(summary_path, summary)
-        mask_iou.main([*scoring[suffix], "--out", os.path.join(args.out, f"mask_iou{suffix}.json"),
-                       "--picture", os.path.join(args.out, f"mask_iou{suffix}.png")])
+        if reference is None:
+            reference = mask_iou.prepare([os.path.join(args.out, "eval")], "all", None, config.height_limit,
+                                         [os.path.join(args.out, "train")])
+        mask_iou.score(reference, run, False, mask_iou.THRESHOLD, mask_iou.SWEEP,
+                       os.path.join(args.out, f"mask_iou{suffix}.json"),
+                       picture=os.path.join(args.out, f"mask_iou{suffix}.png"))
     # Each network averaged over the pallet's 8 symmetries (8 forward passes a sample), after every
     # run's own scores: a device call cut short loses these first.
     for suffix in runs:
-        mask_iou.main([*scoring[suffix], "--symmetries",
-                       "--out", os.path.join(args.out, f"mask_iou{suffix}_symmetries.json")])
+        mask_iou.score(reference, os.path.join(args.out, "run" + suffix), True, mask_iou.THRESHOLD, mask_iou.SWEEP,
+                       os.path.join(args.out, f"mask_iou{suffix}_symmetries.json"))
     return 0
 
 

@@ -368,11 +368,25 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
         "mask_iou", os.path.join(os.path.dirname(__file__), "..", "experiments", "mask_iou.py"))
     mask_iou = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mask_iou)
-    out = str(tmp_path / "mask_iou.json")
-    assert mask_iou.main(["--data", data, "--run", run, "--split", "all", "--out", out]) == 0
-    assert mask_iou.main(["--data", data, "--run", extra_run, "--split", "all", "--out", out + ".extra"]) == 0
-    assert json.load(open(out + ".extra"))["model"]["extra_inputs"] == ["support", "slack"]
-    table = json.load(open(out))["table"]["all"]
+    out, out_extra = str(tmp_path / "mask_iou.json"), str(tmp_path / "mask_iou_extra.json")
+    # Both networks, plain and averaged, on one reference (labels, analytic masks, ceiling).
+    assert mask_iou.main(["--data", data, "--run", run, extra_run, "--split", "all", "--out", out, out_extra,
+                          "--views", "plain", "symmetric"]) == 0
+    reports = {path: json.load(open(path)) for path in (out, out_extra, str(tmp_path / "mask_iou_symmetries.json"),
+                                                         str(tmp_path / "mask_iou_extra_symmetries.json"))}
+    assert [r["symmetries"] for r in reports.values()] == [False, False, True, True]
+    assert [r["model"]["extra_inputs"] for r in reports.values()] == [[], ["support", "slack"]] * 2
+    for report in reports.values():  # the analytic masks' scores and the ceiling are the same reference's
+        for mask in ("support", "com"):
+            assert report["table"]["all"]["denoised"][mask] == reports[out]["table"]["all"]["denoised"][mask]
+        assert report["label_ceiling"] == reports[out]["label_ceiling"] and report["samples"] == len(scenes)
+    # A learned mask that differs from the plain one: the average is the network's, not a copy.
+    assert reports[out]["calibration"] != reports[str(tmp_path / "mask_iou_symmetries.json")]["calibration"]
+    for bad, message in ((["--out", out], "--out needs one path per --run"),
+                         (["--out", out, out_extra, "--symmetries", "--views", "symmetric"], "--symmetries is")):
+        with pytest.raises(SystemExit, match=message):
+            mask_iou.main(["--data", data, "--run", run, extra_run, "--split", "all", *bad])
+    table = reports[out]["table"]["all"]
     assert set(table) == {"denoised", "single_draw"} and set(table["denoised"]) == {"support", "com", "learned"}
     # The labels are the support rule itself: the support mask scores exactly 1 against them.
     assert table["denoised"]["support"]["iou"] == 1.0 and table["denoised"]["support"]["false_stable_rate"] == 0.0
