@@ -258,7 +258,8 @@ def relabel(args: argparse.Namespace) -> int:
             # seed draws afresh, so pooled draws never repeat.
             shard_key = jax.random.fold_in(jax.random.fold_in(key, number), int(entry["sha256"][:8], 16))
             relabelled = dataset.relabel(shard_key, samples, labeller, env_config, add=args.add,
-                                         pairs_per_call=args.pairs_per_call, progress=bar.update)
+                                         pairs_per_call=args.pairs_per_call, progress=bar.update,
+                                         cells_checked=args.add)  # checked above, before any physics
             rollouts += int(samples.simulated.sum()) * args.draws
             info = {**wanted, "shard": entry["file"], "draws_total": sorted(set(relabelled.num_draws.tolist())),
                     "device": jax.devices()[0].device_kind}

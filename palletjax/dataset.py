@@ -616,6 +616,7 @@ def relabel(
     add: bool = False,
     pairs_per_call: int = 256,
     progress: Callable[[int], None] | None = None,
+    cells_checked: bool = False,
 ) -> Samples:
     """The samples labelled again from their stored states, with the labeller's K' fresh draws.
 
@@ -623,14 +624,16 @@ def relabel(
     them, the stable fraction over K + K' draws, which needs the labeller to simulate exactly the cells
     the stored labels did (the same physics shortcuts); a mismatch raises ValueError. Everything but
     the probability and the draw count is kept. The same key and `pairs_per_call` give the same draws
-    (call c of the samples draws from fold_in(key, c * pairs_per_call)).
+    (call c of the samples draws from fold_in(key, c * pairs_per_call)). `cells_checked`: the caller
+    has run `check_planned_cells` on these samples with this labeller (the CLI does, for every shard
+    before any physics), so it is not planned again here.
     """
     if pairs_per_call < 1:
         raise ValueError(f"pairs_per_call must be >= 1, got {pairs_per_call}")
     if len(samples) == 0:
         return samples
     planned = hasattr(labeller, "plan")
-    if add and planned:  # the cells to simulate are known before any physics runs
+    if add and planned and not cells_checked:  # the cells to simulate are known before any physics runs
         check_planned_cells(labeller, samples, env_config)
     states = states_from_samples(samples, env_config)
     probability, simulated, fresh_draws = [], [], 0

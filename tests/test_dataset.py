@@ -359,7 +359,7 @@ def test_collect_rejects_bad_arguments():
 
 
 @pytest.mark.timeout(600)
-def test_collect_command_labels_with_physics(tmp_path, capsys):
+def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
     """The one MJX test here: `palletjax collect` on a 12-inch pallet, 3 states, one orientation, K = 2,
     then `palletjax relabel` of what it wrote."""
     jax.config.update("jax_cpu_enable_async_dispatch", False)  # MJX batches on the CPU can deadlock with it
@@ -387,6 +387,14 @@ def test_collect_command_labels_with_physics(tmp_path, capsys):
 
     # `relabel` from the stored states, same physics (read from the shard's meta), fresh draws: once
     # replacing the labels, once pooled with them under the same seed (so the same fresh draws).
+    checks = []  # `--add` plans each shard's cells once, before any physics (not again in dataset.relabel)
+    check = dataset.check_planned_cells
+
+    def counted_check(labeller, samples, env_config, where="the samples"):
+        checks.append(where)
+        return check(labeller, samples, env_config, where)
+
+    monkeypatch.setattr(dataset, "check_planned_cells", counted_check)
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     try:
         for name, extra in (("fresh", []), ("pooled", ["--add"])):
@@ -397,6 +405,8 @@ def test_collect_command_labels_with_physics(tmp_path, capsys):
     finally:
         jax.config.update("jax_cpu_enable_async_dispatch", True)
     assert json.load(open(tmp_path / "pooled.json"))["written"] == 0
+    shards = [entry["file"] for entry in Dataset(str(tmp_path / "data")).shards]
+    assert checks == shards * 2  # the pooled run and its rerun: each shard planned once
     fresh, pooled = Dataset(str(tmp_path / "fresh")).load(), Dataset(str(tmp_path / "pooled")).load()
     assert np.all(fresh.num_draws == 2) and np.all(pooled.num_draws == 4)
     np.testing.assert_array_equal(fresh.simulated, samples.simulated)
