@@ -19,12 +19,20 @@ uses fresh draws (the noise floor). Reported:
 
     python experiments/physics_agreement.py --out experiments/results/physics_agreement.json
     python experiments/physics_agreement.py --variant free4:max_free=4,free_tiers=1+2 --variant nocap:contacts_per_free_body=0
+    python experiments/physics_agreement.py --pool a.json b.json --out pooled.json   # samples of other seeds
+
+`--pool` adds up reports of disjoint samples (other seeds) into one: (a), (b), (c), the shortcut
+cells and the groups by planner and fill level, each weighted by its cells (the per-draw figures by
+cells too: every report must have the same K). The masks' scores (d) are not pooled (a report keeps
+rates, not the counts under them). Physics configs may differ (the early exit on in some samples):
+the pooled report lists the fields that do.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import multiprocessing
 import os
 import sys
@@ -100,6 +108,101 @@ def parse_variant(text: str) -> tuple[str, dict]:
     return name, overrides
 
 
+def _weighted(values: list, weights: list) -> float | None:
+    """The mean of the non-None values, weighted (None when no weight is left)."""
+    pairs = [(v, w) for v, w in zip(values, weights) if v is not None and w > 0]
+    total = sum(w for _, w in pairs)
+    return sum(v * w for v, w in pairs) / total if total else None
+
+
+def _pool_probability(parts: list[dict], cells: list[int]) -> dict:
+    """Pools `probability_agreement` dicts: mean |dP| weighted by cells, confident counts added."""
+    confident = [part["confident_cells"] for part in parts]
+    agreeing = [round((part["confident_agreement"] or 0.0) * n) for part, n in zip(parts, confident)]
+    return {"mean_abs_dp": _weighted([part["mean_abs_dp"] for part in parts], cells),
+            "confident_cells": sum(confident), "confident_agreeing": sum(agreeing),
+            "confident_agreement": sum(agreeing) / sum(confident) if sum(confident) else None}
+
+
+def pool_reports(reports: list[dict], names: list[str]) -> dict:
+    """One report from several of disjoint samples (see the module docstring)."""
+    if len(reports) < 2:
+        raise ValueError(f"--pool needs two reports or more, got {len(reports)}")
+    for name, report in zip(names, reports):
+        if report["draws"] != reports[0]["draws"] or report["env_config"] != reports[0]["env_config"]:
+            raise ValueError(f"--pool {name}: K = {report['draws']} draws and its env config must be those of "
+                             f"{names[0]} (K = {reports[0]['draws']})")
+    for i, j in ((i, j) for i in range(len(reports)) for j in range(i)):
+        if reports[i]["by_source"] == reports[j]["by_source"] and reports[i]["b_probability"] == reports[j]["b_probability"]:
+            raise ValueError(f"--pool {names[i]} and {names[j]} hold the same sample (the same seed?)")
+    simulated = [r["cells"] - r["shortcut_cells_sampled"] for r in reports]
+    knife = [round(r["knife_edge_fraction"] * n) for r, n in zip(reports, simulated)]
+    fields = sorted(set().union(*(r["physics_config"] for r in reports)))
+    differences = {f: [r["physics_config"].get(f) for r in reports] for f in fields
+                   if len({json.dumps(r["physics_config"].get(f)) for r in reports}) > 1}
+    groups = sorted(set().union(*(r["by_source"] for r in reports)))
+    kinds = sorted(set().union(*(r["shortcut_cells"] for r in reports)))
+    by_source = {}
+    for group in groups:
+        parts = [r["by_source"][group] for r in reports if group in r["by_source"]]
+        counts = [part["cells"] for part in parts]
+        by_source[group] = {"cells": sum(counts),
+                            "reference_stable": _weighted([part["reference_stable"] for part in parts], counts),
+                            **_pool_probability(parts, counts)}
+    shortcut = {}
+    for kind in kinds:
+        parts = [r["shortcut_cells"][kind] for r in reports if kind in r["shortcut_cells"]]
+        counts = [part["cells"] for part in parts]
+        shortcut[kind] = {"cells": sum(counts), "label": parts[0]["label"],
+                          **{name: _weighted([part[name] for part in parts], counts) for name in (
+                              "reference_stable_fraction", "mean_abs_dp", "reference_agrees_all_draws",
+                              "mjx_stable_fraction")}}
+    return {
+        "pooled": names, "samples": len(reports), "draws": reports[0]["draws"],
+        "env_config": reports[0]["env_config"], "physics_config_differences": differences,
+        "devices": sorted({r["device"] for r in reports}),
+        "pairs": sum(r["pairs"] for r in reports), "cells": sum(r["cells"] for r in reports),
+        "simulated_cells": sum(simulated), "shortcut_cells_sampled": sum(r["shortcut_cells_sampled"] for r in reports),
+        "knife_edge_fraction": sum(knife) / sum(simulated),
+        "a_same_draws": {
+            "all": _weighted([r["a_same_draws"]["all"] for r in reports], simulated),
+            "off_knife_edge": _weighted([r["a_same_draws"]["off_knife_edge"] for r in reports],
+                                        [n - k for n, k in zip(simulated, knife)]),
+            "on_knife_edge": _weighted([r["a_same_draws"]["on_knife_edge"] for r in reports], knife),
+        },
+        "b_probability": _pool_probability([r["b_probability"] for r in reports], simulated),
+        "b_probability_per_sample": [r["b_probability"]["mean_abs_dp"] for r in reports],
+        "c_noise_floor": {"per_draw_agreement": _weighted([r["c_noise_floor"]["per_draw_agreement"] for r in reports],
+                                                          simulated),
+                          **_pool_probability([r["c_noise_floor"] for r in reports], simulated)},
+        "shortcut_cells": shortcut,
+        "shortcut_cells_agreeing_every_draw": sum(round((s["reference_agrees_all_draws"] or 0.0) * s["cells"])
+                                                  for s in shortcut.values()),
+        "by_source": by_source,
+    }
+
+
+def pool_main(paths: list[str], out: str | None) -> int:
+    try:
+        reports = [json.load(open(path)) for path in paths]
+        pooled = pool_reports(reports, [os.path.basename(path) for path in paths])
+    except (OSError, ValueError, KeyError) as error:
+        raise SystemExit(f"--pool: {error!r}") from None
+    b, c = pooled["b_probability"], pooled["c_noise_floor"]
+    print(f"{pooled['samples']} samples pooled: {pooled['pairs']} pairs, {pooled['simulated_cells']} simulated cells, "
+          f"{pooled['shortcut_cells_sampled']} shortcut cells ({pooled['shortcut_cells_agreeing_every_draw']} agreeing "
+          f"on every draw)")
+    print(f"(a) same draws {100 * pooled['a_same_draws']['all']:.2f} %; (b) mean |dP| {b['mean_abs_dp']:.4f} "
+          f"(per sample {', '.join(f'{v:.4f}' for v in pooled['b_probability_per_sample'])}), confident "
+          f"{b['confident_agreeing']} of {b['confident_cells']}; (c) C vs C mean |dP| {c['mean_abs_dp']:.4f}")
+    for group, scores in pooled["by_source"].items():
+        print(f"  {group:10s} {scores['cells']:4d} cells, mean |dP| {scores['mean_abs_dp']:.4f}, confident "
+              f"{scores['confident_agreeing']} of {scores['confident_cells']}")
+    if out:
+        atomic_write_json(out, pooled)
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=32, help="episodes per planner")
@@ -116,7 +219,11 @@ def main(argv=None) -> int:
                         help="an extra MJX configuration scored against the same reference draws (repeatable)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None)
+    parser.add_argument("--pool", nargs="+", default=None, metavar="REPORT",
+                        help="pool these reports (disjoint samples) into --out; runs no physics")
     args = parser.parse_args(argv)
+    if args.pool is not None:
+        return pool_main(args.pool, args.out)
     config = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, num_draws=args.draws,
                                    free_tiers=physics.default_tiers(args.max_free),
                                    skip_floor=True)
@@ -224,7 +331,7 @@ def main(argv=None) -> int:
     p_mjx, p_ref, p_fresh = mjx_stable.mean(1), ref_same.mean(1), ref_fresh.mean(1)
     report = {
         "device": device.device_kind, "jax": jax.__version__, "physics_config": dataclasses.asdict(config),
-        "env_config": dataclasses.asdict(env_config), "pairs": num_pairs, "cells": int(len(pair)),
+        "env_config": dataclasses.asdict(env_config), "args": vars(args), "pairs": num_pairs, "cells": int(len(pair)),
         "shortcut_cells_sampled": int(is_shortcut.sum()), "draws": args.draws, "mjx_seconds": mjx_seconds,
         "reference_seconds": reference_seconds, "reference_workers": args.workers,
         "knife_edge_fraction": float(knife[sim].mean()),
