@@ -32,7 +32,7 @@ import argparse
 import os
 import sys
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -137,8 +137,8 @@ class Reference(NamedTuple):
     labels: dict[str, np.ndarray]  # LABELS -> (M, L, W) bool
     analytic: dict[str, np.ndarray]  # "support", "com" -> (M, L, W) bool
     group_cells: dict[str, np.ndarray]  # "all" and each source -> (M, L, W) bool: geometric cells of its samples
-    ceiling: dict
-    split_half: dict | None
+    ceiling: dict  # group -> `label_noise.label_ceiling` dict (groups with cells, K >= 2)
+    split_half: dict | None  # `label_noise.split_half` when every sample has the same K >= 2
     info: dict  # how the samples were chosen, for the report
 
 
@@ -203,10 +203,12 @@ def make_reference(samples: dataset.Samples, height_limit: int, seed: int, info:
 
 
 def score(reference: Reference, run: str, symmetric: bool, threshold: float, sweep_thresholds: Sequence[float],
-          out: str, picture: str | None = None, picture_samples: int = 4, model_and_params=None) -> dict:
+          out: str, picture: str | None = None, picture_samples: int = 4,
+          loaded: tuple[mask_model.MaskModel, Any, dict] | None = None) -> dict:
     """Scores the learned mask of `run` (averaged over the pallet's symmetries if `symmetric`) with
-    both analytic masks on `reference`; writes the report to `out` (and a picture), prints a table."""
-    model, params, _ = model_and_params or mask_model.load_trained(run)
+    both analytic masks on `reference`; writes the report to `out` (and a picture), prints a table.
+    `loaded`: `mask_model.load_trained(run)` already done (model, params, saved metrics)."""
+    model, params, _ = loaded or mask_model.load_trained(run)
     samples, labels, geometric = reference.samples, reference.labels, reference.samples.geometric
     probability_learned = learned_probability(model, params, samples, symmetric=symmetric)
     masks = {**reference.analytic, "learned": (probability_learned >= threshold) & geometric}
@@ -293,15 +295,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threshold", type=float, default=THRESHOLD, help="learned mask: probability >= this")
     parser.add_argument("--sweep", type=float, nargs="*", default=list(SWEEP),
                         help="also score the learned mask at these thresholds (its operating points), all samples")
-    parser.add_argument("--views", nargs="+", choices=VIEWS, default=["plain"],
-                        help="plain: the network's prediction; symmetric: averaged over the pallet's mirror "
-                             "images and transposes, written to <out>_symmetries.json when both are asked for")
+    parser.add_argument("--views", nargs="+", choices=VIEWS, default=None,
+                        help="plain (the default): the network's prediction; symmetric: averaged over the "
+                             "pallet's mirror images and transposes, written to <out>_symmetries.json when both "
+                             "are asked for (every run's plain scores first)")
     parser.add_argument("--symmetries", action="store_true", help="the same as --views symmetric")
     parser.add_argument("--seed", type=int, default=0, help="key of the single-draw labels")
     parser.add_argument("--exclude-seen", nargs="*", default=[], metavar="DATA",
                         help="drop samples whose heightmap and box one of these datasets holds (the training data)")
     parser.add_argument("--max-samples", type=int, default=None, help="score at most this many samples")
-    parser.add_argument("--picture", nargs="*", default=[], help="PNG of a few samples side by side, one per run")
+    parser.add_argument("--picture", nargs="+", default=[],
+                        help="PNG of a few samples side by side, one per run (of the first view)")
     parser.add_argument("--picture-samples", type=int, default=4)
     parser.add_argument("--out", nargs="+", default=[os.path.join(os.path.dirname(os.path.abspath(__file__)),
                                                                   "results", "mask_iou.json")],
@@ -312,29 +316,31 @@ def main(argv: list[str] | None = None) -> int:
     if len(args.out) != len(args.run) or len(args.picture) not in (0, len(args.run)):
         raise SystemExit(f"--out needs one path per --run ({len(args.run)}), got {len(args.out)}; "
                          f"--picture none or one per run, got {len(args.picture)}")
-    if args.symmetries and args.views != ["plain"]:
+    if args.symmetries and args.views is not None:
         raise SystemExit(f"--symmetries is --views symmetric: give one of them, got --views {' '.join(args.views)}")
-    views = ["symmetric"] if args.symmetries else list(dict.fromkeys(args.views))
+    asked = ["symmetric"] if args.symmetries else args.views or ["plain"]
+    views = [view for view in VIEWS if view in asked]  # plain first: cut short, a run loses the averages first
+    outs = [path for view in views for path in (
+        [symmetries_path(out) for out in args.out] if view == "symmetric" and len(views) > 1 else args.out)]
+    if len(set(map(os.path.abspath, outs))) < len(outs) or len(set(map(os.path.abspath, args.run))) < len(args.run):
+        raise SystemExit(f"--run and the reports (--out {' '.join(args.out)}, views {views}: {outs}) must be distinct")
 
     loaded = [mask_model.load_trained(run) for run in args.run]
-    fraction = args.validation_fraction
-    if fraction is None:
+    fraction = args.validation_fraction  # which samples a split holds: no matter for --split all
+    if fraction is None and args.split != "all":
         fractions = {float(saved.get("extra", {}).get("validation_fraction", 0.1)) for _, _, saved in loaded}
-        if len(fractions) > 1 and args.split != "all":
+        if len(fractions) > 1:
             raise SystemExit(f"the runs were trained with validation fractions {sorted(fractions)}: "
                              "give --validation-fraction, or score them apart")
-        (fraction, *_) = sorted(fractions)
+        (fraction,) = fractions
     reference = prepare(args.data, args.split, fraction, loaded[0][0].config.height_limit, args.exclude_seen,
                         args.max_samples, args.seed)
-    # Every run's plain scores before any averaged ones (8 forward passes a sample): cut short, a
-    # run loses the averages first.
-    for view in views:
-        for index, (run, out) in enumerate(zip(args.run, args.out)):
-            symmetric = view == "symmetric"
-            score(reference, run, symmetric, args.threshold, args.sweep,
-                  symmetries_path(out) if symmetric and len(views) > 1 else out,
-                  picture=args.picture[index] if args.picture and view == views[0] else None,
-                  picture_samples=args.picture_samples, model_and_params=loaded[index])
+    # Every run's plain scores before any averaged ones (8 forward passes a sample).
+    jobs = [(view, index) for view in views for index in range(len(args.run))]
+    for (view, index), out in zip(jobs, outs):
+        score(reference, args.run[index], view == "symmetric", args.threshold, args.sweep, out,
+              picture=args.picture[index] if args.picture and view == views[0] else None,
+              picture_samples=args.picture_samples, loaded=loaded[index])
     return 0
 
 

@@ -23,9 +23,13 @@ uses fresh draws (the noise floor). Reported:
 
 `--pool` adds up reports of disjoint samples (other seeds) into one: (a), (b), (c), the shortcut
 cells and the groups by planner and fill level, each weighted by its cells (the per-draw figures by
-cells too: every report must have the same K). The masks' scores (d) are not pooled (a report keeps
-rates, not the counts under them). Physics configs may differ (the early exit on in some samples):
-the pooled report lists the fields that do.
+cells too: every report must have the same K). The masks' scores (d), the variants and the
+timings are not pooled (a report keeps rates, not the counts under them). Physics configs may
+differ (the early exit on in some samples): the pooled report lists the fields that do, None for a
+field a report's version did not have yet (it ran as that field's default then: no early exit).
+Two reports of the same sample (the same seed, say once with a variant's physics) are refused: the
+same arguments, or, for reports from before they were recorded, the same states (pairs and the
+fractions of feasible cells of each kind, which the states and boxes alone decide).
 """
 
 from __future__ import annotations
@@ -108,7 +112,7 @@ def parse_variant(text: str) -> tuple[str, dict]:
     return name, overrides
 
 
-def _weighted(values: list, weights: list) -> float | None:
+def _weighted(values: list[float | None], weights: list[int]) -> float | None:
     """The mean of the non-None values, weighted (None when no weight is left)."""
     pairs = [(v, w) for v, w in zip(values, weights) if v is not None and w > 0]
     total = sum(w for _, w in pairs)
@@ -132,8 +136,14 @@ def pool_reports(reports: list[dict], names: list[str]) -> dict:
         if report["draws"] != reports[0]["draws"] or report["env_config"] != reports[0]["env_config"]:
             raise ValueError(f"--pool {name}: K = {report['draws']} draws and its env config must be those of "
                              f"{names[0]} (K = {reports[0]['draws']})")
+    sample_args = ("seed", "episodes", "fill_levels", "buffer", "cells", "shortcut_cells")
     for i, j in ((i, j) for i in range(len(reports)) for j in range(i)):
-        if reports[i]["by_source"] == reports[j]["by_source"] and reports[i]["b_probability"] == reports[j]["b_probability"]:
+        a, b = reports[i], reports[j]
+        if "args" in a and "args" in b:
+            same = all(a["args"].get(name) == b["args"].get(name) for name in sample_args)
+        else:
+            same = (a["pairs"], a["decided_fraction_of_feasible"]) == (b["pairs"], b["decided_fraction_of_feasible"])
+        if same:
             raise ValueError(f"--pool {names[i]} and {names[j]} hold the same sample (the same seed?)")
     simulated = [r["cells"] - r["shortcut_cells_sampled"] for r in reports]
     knife = [round(r["knife_edge_fraction"] * n) for r, n in zip(reports, simulated)]
@@ -183,11 +193,20 @@ def pool_reports(reports: list[dict], names: list[str]) -> dict:
 
 
 def pool_main(paths: list[str], out: str | None) -> int:
+    """`--pool`: reads the reports, pools them, prints a summary, writes `out` (if given)."""
+    reports = []
+    for path in paths:
+        try:
+            with open(path) as file:
+                reports.append(json.load(file))
+        except (OSError, ValueError) as error:
+            raise SystemExit(f"--pool {path}: {error}") from None
     try:
-        reports = [json.load(open(path)) for path in paths]
-        pooled = pool_reports(reports, [os.path.basename(path) for path in paths])
-    except (OSError, ValueError, KeyError) as error:
-        raise SystemExit(f"--pool: {error!r}") from None
+        pooled = pool_reports(reports, paths)
+    except KeyError as error:
+        raise SystemExit(f"--pool: a report lacks the field {error} (not a physics_agreement.py report?)") from None
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
     b, c = pooled["b_probability"], pooled["c_noise_floor"]
     print(f"{pooled['samples']} samples pooled: {pooled['pairs']} pairs, {pooled['simulated_cells']} simulated cells, "
           f"{pooled['shortcut_cells_sampled']} shortcut cells ({pooled['shortcut_cells_agreeing_every_draw']} agreeing "
@@ -223,6 +242,10 @@ def main(argv=None) -> int:
                         help="pool these reports (disjoint samples) into --out; runs no physics")
     args = parser.parse_args(argv)
     if args.pool is not None:
+        given = [name for name, value in vars(args).items() if name not in ("pool", "out")
+                 and value != parser.get_default(name)]
+        if given:
+            raise SystemExit(f"--pool runs no physics: drop {', '.join('--' + n.replace('_', '-') for n in given)}")
         return pool_main(args.pool, args.out)
     config = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, num_draws=args.draws,
                                    free_tiers=physics.default_tiers(args.max_free),

@@ -371,10 +371,12 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     out, out_extra = str(tmp_path / "mask_iou.json"), str(tmp_path / "mask_iou_extra.json")
     # Both networks, plain and averaged, on one reference (labels, analytic masks, ceiling).
     assert mask_iou.main(["--data", data, "--run", run, extra_run, "--split", "all", "--out", out, out_extra,
-                          "--views", "plain", "symmetric"]) == 0
+                          "--views", "symmetric", "plain"]) == 0
     reports = {path: json.load(open(path)) for path in (out, out_extra, str(tmp_path / "mask_iou_symmetries.json"),
                                                          str(tmp_path / "mask_iou_extra_symmetries.json"))}
     assert [r["symmetries"] for r in reports.values()] == [False, False, True, True]
+    written = [os.stat(path).st_mtime_ns for path in reports]  # plain first, whatever order --views gives
+    assert max(written[:2]) <= min(written[2:])
     assert [r["model"]["extra_inputs"] for r in reports.values()] == [[], ["support", "slack"]] * 2
     for report in reports.values():  # the analytic masks' scores and the ceiling are the same reference's
         for mask in ("support", "com"):
@@ -383,7 +385,8 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     # A learned mask that differs from the plain one: the average is the network's, not a copy.
     assert reports[out]["calibration"] != reports[str(tmp_path / "mask_iou_symmetries.json")]["calibration"]
     for bad, message in ((["--out", out], "--out needs one path per --run"),
-                         (["--out", out, out_extra, "--symmetries", "--views", "symmetric"], "--symmetries is")):
+                         (["--out", out, out_extra, "--symmetries", "--views", "plain"], "--symmetries is"),
+                         (["--out", out, out], "must be distinct")):
         with pytest.raises(SystemExit, match=message):
             mask_iou.main(["--data", data, "--run", run, extra_run, "--split", "all", *bad])
     table = reports[out]["table"]["all"]

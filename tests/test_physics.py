@@ -790,31 +790,41 @@ def test_bad_physics_params_name_the_field(field, value):
 
 
 def _agreement_report(simulated: int, knife: int, dp: float, confident: int, agreeing: int, groups: dict,
-                      early_exit: bool) -> dict:
-    """A `physics_agreement.py` report with only the fields `--pool` reads; 10 shortcut cells."""
+                      early_exit: bool, per_draw: tuple[float, float, float], floor_cells: int, seed: int) -> dict:
+    """A `physics_agreement.py` report with only the fields `--pool` reads; `floor_cells` shortcut cells.
+    per_draw: (a) same-draw agreement off the knife edge, on it, and C against C."""
+    off, on, fresh = per_draw
     probability = {"mean_abs_dp": dp, "confident_cells": confident, "confident_agreement": agreeing / confident}
     return {
         "draws": 16, "env_config": {"pallet_length": 25}, "physics_config": {"early_exit": early_exit, "max_free": 8},
-        "device": "cpu", "pairs": simulated // 5, "cells": simulated + 10, "shortcut_cells_sampled": 10,
-        "knife_edge_fraction": knife / simulated,
-        "a_same_draws": {"all": 0.9, "off_knife_edge": 1.0, "on_knife_edge": 0.5},
-        "b_probability": probability, "c_noise_floor": {"per_draw_agreement": 0.8, **probability},
-        "shortcut_cells": {"floor": {"cells": 10, "label": 1.0, "reference_stable_fraction": 1.0, "mean_abs_dp": 0.0,
-                                     "reference_agrees_all_draws": 1.0, "mjx_stable_fraction": 1.0}},
+        "device": "cpu", "pairs": simulated // 5, "cells": simulated + floor_cells, "shortcut_cells_sampled": floor_cells,
+        "knife_edge_fraction": knife / simulated, "decided_fraction_of_feasible": {"simulated": 0.5},
+        "args": {"seed": seed, "episodes": 8},
+        "a_same_draws": {"all": ((simulated - knife) * off + knife * on) / simulated, "off_knife_edge": off,
+                         "on_knife_edge": on},
+        "b_probability": probability, "c_noise_floor": {"per_draw_agreement": fresh, **probability},
+        "shortcut_cells": {"floor": {"cells": floor_cells, "label": 1.0, "reference_stable_fraction": 1.0,
+                                     "mean_abs_dp": 0.0, "reference_agrees_all_draws": 1.0, "mjx_stable_fraction": 1.0}},
         "by_source": {group: {"cells": cells, "reference_stable": 0.5, "mean_abs_dp": value, "confident_cells": 2,
                               "confident_agreement": 1.0} for group, (cells, value) in groups.items()},
     }
 
 
 def test_agreement_pool_weights_each_figure_by_its_cells(tmp_path):
-    """`physics_agreement.py --pool`: the pooled mean |dP| is the cell-weighted mean, confident counts
-    add up, a group in one sample only keeps its own figures; the same sample twice, or other K, refused."""
+    """`physics_agreement.py --pool`: each pooled figure is the mean weighted by its own cells (the
+    knife-edge figure by knife-edge cells), confident counts add up, a group or shortcut kind in one
+    sample only keeps its own figures; the same sample twice, or other K, is refused."""
     spec = importlib.util.spec_from_file_location(
         "physics_agreement", os.path.join(os.path.dirname(__file__), "..", "experiments", "physics_agreement.py"))
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
-    first = _agreement_report(100, 20, 0.02, 40, 40, {"dbl@5": (60, 0.01), "hm@5": (40, 0.035)}, early_exit=False)
-    second = _agreement_report(300, 60, 0.04, 60, 57, {"dbl@5": (300, 0.04)}, early_exit=True)
+    first = _agreement_report(100, 20, 0.02, 40, 40, {"dbl@5": (60, 0.01), "hm@5": (40, 0.035)}, early_exit=False,
+                              per_draw=(1.0, 0.5, 0.8), floor_cells=10, seed=0)
+    second = _agreement_report(300, 30, 0.04, 60, 57, {"dbl@5": (300, 0.04)}, early_exit=True,
+                               per_draw=(0.9, 0.7, 0.9), floor_cells=20, seed=1)
+    second["shortcut_cells"]["toppling"] = {"cells": 5, "label": 0.0, "reference_stable_fraction": 0.2,
+                                            "mean_abs_dp": 0.2, "reference_agrees_all_draws": 0.8,
+                                            "mjx_stable_fraction": 0.0}
     paths = []
     for name, report in (("first", first), ("second", second)):
         paths.append(str(tmp_path / f"{name}.json"))
@@ -822,17 +832,26 @@ def test_agreement_pool_weights_each_figure_by_its_cells(tmp_path):
     out = str(tmp_path / "pooled.json")
     assert script.main(["--pool", *paths, "--out", out]) == 0
     pooled = json.load(open(out))
-    assert pooled["simulated_cells"] == 400 and pooled["pairs"] == 80 and pooled["shortcut_cells_sampled"] == 20
+    assert pooled["simulated_cells"] == 400 and pooled["pairs"] == 80 and pooled["shortcut_cells_sampled"] == 30
     assert pooled["b_probability"]["mean_abs_dp"] == pytest.approx((100 * 0.02 + 300 * 0.04) / 400)
     assert pooled["b_probability"]["confident_agreeing"] == 97 and pooled["b_probability"]["confident_cells"] == 100
-    assert pooled["a_same_draws"] == pytest.approx({"all": 0.9, "off_knife_edge": 1.0, "on_knife_edge": 0.5})
-    assert pooled["knife_edge_fraction"] == pytest.approx(0.2)
+    assert pooled["knife_edge_fraction"] == pytest.approx(50 / 400)
+    assert pooled["a_same_draws"]["off_knife_edge"] == pytest.approx((80 * 1.0 + 270 * 0.9) / 350)
+    assert pooled["a_same_draws"]["on_knife_edge"] == pytest.approx((20 * 0.5 + 30 * 0.7) / 50)
+    assert pooled["a_same_draws"]["all"] == pytest.approx((80 * 1.0 + 20 * 0.5 + 270 * 0.9 + 30 * 0.7) / 400)
+    assert pooled["c_noise_floor"]["per_draw_agreement"] == pytest.approx((100 * 0.8 + 300 * 0.9) / 400)
     assert pooled["by_source"]["dbl@5"]["mean_abs_dp"] == pytest.approx((60 * 0.01 + 300 * 0.04) / 360)
     assert pooled["by_source"]["hm@5"]["cells"] == 40 and pooled["by_source"]["hm@5"]["mean_abs_dp"] == 0.035
-    assert pooled["shortcut_cells_agreeing_every_draw"] == 20
+    assert pooled["shortcut_cells"]["floor"]["cells"] == 30 and pooled["shortcut_cells"]["toppling"]["cells"] == 5
+    assert pooled["shortcut_cells_agreeing_every_draw"] == 30 + 4
     assert pooled["physics_config_differences"] == {"early_exit": [False, True]}
-    with pytest.raises(SystemExit, match="the same sample"):
-        script.main(["--pool", paths[0], paths[0]])
+    # The same seed with other physics (a variant's): the same sample, refused; so is a file twice.
+    json.dump({**second, "args": first["args"]}, open(paths[1], "w"))
+    for pair in ([paths[0], paths[0]], paths):
+        with pytest.raises(SystemExit, match="the same sample"):
+            script.main(["--pool", *pair])
     json.dump({**second, "draws": 8}, open(paths[1], "w"))
     with pytest.raises(SystemExit, match="K = 8 draws"):
         script.main(["--pool", *paths])
+    with pytest.raises(SystemExit, match="drop --seed"):
+        script.main(["--pool", *paths, "--seed", "3"])
