@@ -7,6 +7,10 @@ over sliding windows: a second implementation, independent of the shifted-view l
 
 from __future__ import annotations
 
+import importlib.util
+import os
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -59,6 +63,15 @@ def with_heightmap(state: EnvState, heightmap) -> EnvState:
 def action(config: EnvConfig, slot: int, orientation: int, x: int, y: int) -> jax.Array:
     """() int32 flat action for (slot, orientation, x, y)."""
     return jnp.int32(encode_action(slot, orientation, x, y, config))
+
+
+def load_experiment(name: str) -> types.ModuleType:
+    """The script experiments/<name>.py as a module (the scripts are not a package)."""
+    spec = importlib.util.spec_from_file_location(
+        name, os.path.join(os.path.dirname(__file__), "..", "experiments", f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def assert_trees_equal(a, b) -> None:

@@ -107,10 +107,9 @@ def test_ceiling_rejects_bad_input(probability, draws, field):
 def test_label_noise_script_measures_two_labellings_and_predicts_them(tmp_path):
     """Two independent 16-draw labellings of the same samples (true p known): the script matches the
     samples by identity, measures their agreement, and the ceiling model's prediction lands near it."""
-    import importlib.util
     import json
-    import os
 
+    from conftest import load_experiment
     from palletjax import dataset
     from test_mask_model import SCENE_CONFIG, hand_built_scenes
 
@@ -129,10 +128,7 @@ def test_label_noise_script_measures_two_labellings_and_predicts_them(tmp_path):
         folders[name] = str(tmp_path / name)
         dataset.Dataset(folders[name]).append(part, SCENE_CONFIG)
 
-    spec = importlib.util.spec_from_file_location(
-        "label_noise_script", os.path.join(os.path.dirname(__file__), "..", "experiments", "label_noise.py"))
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_experiment("label_noise")
     out = str(tmp_path / "label_noise.json")
     assert script.main(["--data", folders["data"], "--fresh", folders["fresh"], "--pooled", folders["pooled"],
                         "--out", out]) == 0

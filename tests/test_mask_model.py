@@ -7,7 +7,6 @@ Networks here are tiny (8-16 channels, an 8 x 8 grid) so each compiles in second
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import itertools
 import json
 import os
@@ -25,7 +24,7 @@ from palletjax.env import Palletization
 from palletjax.mask_model import MaskModel, MaskModelConfig, TrainConfig
 from palletjax.types import EnvConfig
 
-from conftest import assert_trees_equal
+from conftest import assert_trees_equal, load_experiment
 
 SCENE_CONFIG = EnvConfig(pallet_length=8, pallet_width=8, height_limit=8, box_sizes=((3, 3, 2), (2, 2, 2), (3, 2, 2)),
                          box_counts=(2, 2, 2))
@@ -364,10 +363,7 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert json.load(open(os.path.join(extra_run, "metrics.json")))["train"]["augment"] is True
 
     # The measurement script runs on the result: every mask against both label kinds, JSON out.
-    spec = importlib.util.spec_from_file_location(
-        "mask_iou", os.path.join(os.path.dirname(__file__), "..", "experiments", "mask_iou.py"))
-    mask_iou = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mask_iou)
+    mask_iou = load_experiment("mask_iou")
     out, out_extra = str(tmp_path / "mask_iou.json"), str(tmp_path / "mask_iou_extra.json")
     # Both networks, plain and averaged, on one reference (labels, analytic masks, ceiling).
     assert mask_iou.main(["--data", data, "--run", run, extra_run, "--split", "all", "--out", out, out_extra,
@@ -407,10 +403,7 @@ def test_mask_pipeline_trains_and_scores_data_labelled_elsewhere(tmp_path):
     out = tmp_path / "pipeline"
     dataset.Dataset(str(out / "train")).append(train.replace(episode=np.arange(8) * 7), SCENE_CONFIG)
     dataset.Dataset(str(out / "eval")).append(held_out, SCENE_CONFIG)
-    spec = importlib.util.spec_from_file_location(
-        "mask_pipeline", os.path.join(os.path.dirname(__file__), "..", "experiments", "mask_pipeline.py"))
-    pipeline = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(pipeline)
+    pipeline = load_experiment("mask_pipeline")
     # The network, learning rate and batch size of the train-mask test: its compiled steps are reused.
     assert pipeline.main(["--out", str(out), "--collect", "--epochs", "1", "--batch-size", "2", "--lr", "3e-3",
                           "--features", "16", "32", "--extra-inputs", "support", "slack"]) == 0

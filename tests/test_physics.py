@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib.util
 import json
-import os
 
 import chex
 import jax
@@ -33,6 +31,8 @@ from palletjax import geometry, physics
 from palletjax.env import Judgement, Palletization, encode_action
 from palletjax.physics import Labeller, Noise, PhysicsConfig, PhysicsJudge, PhysicsParams
 from palletjax.types import EnvConfig
+
+from conftest import load_experiment
 
 jax.config.update("jax_cpu_enable_async_dispatch", False)
 
@@ -814,10 +814,7 @@ def test_agreement_pool_weights_each_figure_by_its_cells(tmp_path):
     """`physics_agreement.py --pool`: each pooled figure is the mean weighted by its own cells (the
     knife-edge figure by knife-edge cells), confident counts add up, a group or shortcut kind in one
     sample only keeps its own figures; the same sample twice, or other K, is refused."""
-    spec = importlib.util.spec_from_file_location(
-        "physics_agreement", os.path.join(os.path.dirname(__file__), "..", "experiments", "physics_agreement.py"))
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = load_experiment("physics_agreement")
     first = _agreement_report(100, 20, 0.02, 40, 40, {"dbl@5": (60, 0.01), "hm@5": (40, 0.035)}, early_exit=False,
                               per_draw=(1.0, 0.5, 0.8), floor_cells=10, seed=0)
     second = _agreement_report(300, 30, 0.04, 60, 57, {"dbl@5": (300, 0.04)}, early_exit=True,
