@@ -76,7 +76,7 @@ def learned_probability(model: mask_model.MaskModel, params, samples: dataset.Sa
     """(M, L, W) float32 predicted stability probability; `symmetric`: averaged over the pallet's
     symmetries (`mask_model.symmetric_probability`, 8 forward passes on a square pallet)."""
     model.config.check_boxes(samples.box_dims, "the samples' box_dims")
-    predict = jax.jit(model.predict)
+    predict = mask_model.compiled_predict(model.config)  # compiled once per network config
 
     def predict_all(heightmaps: np.ndarray, boxes: np.ndarray) -> np.ndarray:
         out = []

@@ -232,6 +232,13 @@ def _compiled_init(config: MaskModelConfig):
     return jax.jit(UNet(config.features).init)
 
 
+@functools.lru_cache(maxsize=8)
+def compiled_predict(config: MaskModelConfig):
+    """`MaskModel(config).predict` under jit, one per config: host loops that score a network several
+    times (plain and symmetry-averaged, `experiments/mask_iou.py`) compile it once."""
+    return jax.jit(MaskModel(config).predict)
+
+
 # ---------------------------------------------------------------------------------------------
 # Loss and metrics
 # ---------------------------------------------------------------------------------------------
