@@ -20,9 +20,10 @@ import orbax.checkpoint as ocp
 class Checkpointer:
     """Save and restore (state pytree, JSON config) pairs by step in one folder."""
 
-    def __init__(self, directory: str, max_to_keep: int | None = 3):
+    def __init__(self, directory: str, max_to_keep: int | None = 3, create: bool = True):
+        """create: make the folder if missing (False for reading: a mistyped path creates nothing)."""
         self.directory = os.path.abspath(directory)
-        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create)
         self.manager = ocp.CheckpointManager(self.directory, options=options)
 
     def latest_step(self) -> int | None:
@@ -84,5 +85,5 @@ def save(directory: str, step: int, state: Any, config: dict) -> None:
 
 def restore(directory: str, template: Any, step: int | None = None) -> tuple[Any, dict]:
     """One-shot `Checkpointer(directory).restore(...)`."""
-    with Checkpointer(directory) as checkpointer:
+    with Checkpointer(directory, create=False) as checkpointer:
         return checkpointer.restore(template, step)

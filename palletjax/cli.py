@@ -8,6 +8,19 @@ import sys
 import time
 
 
+SEED_RANGE = (0, 2**32 - 1)  # jax.random.key reads a seed modulo 2**32: larger ones would repeat smaller ones
+INT32_RANGE = (0, 2**31 - 1)  # stored per sample as int32
+
+
+def _check_ranges(args: argparse.Namespace, ranges: dict[str, tuple[int, int | None]]) -> None:
+    """Raises ValueError naming the first flag outside its inclusive (low, high) range (high None: unbounded)."""
+    for name, (low, high) in ranges.items():
+        value = getattr(args, name)
+        if value < low or (high is not None and value > high):
+            allowed = f">= {low}" if high is None else f"in {low}..{high}"
+            raise ValueError(f"--{name.replace('_', '-')} must be {allowed}, got {value}")
+
+
 def _add_env_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--buffer", type=int, default=1, help="buffer size N, 1..5 (default 1)")
     parser.add_argument("--pallet", type=int, nargs=3, default=(25, 25, 25), metavar=("L", "W", "H"),
@@ -27,10 +40,7 @@ def _env_config(args: argparse.Namespace):
 
 def evaluate(args: argparse.Namespace) -> int:
     """Run a planner for a number of episodes and report utilisation."""
-    if args.episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.batch < 1:
-        raise ValueError(f"--batch must be >= 1, got {args.batch}")
+    _check_ranges(args, {"episodes": (1, None), "batch": (1, None), "seed": SEED_RANGE})
     config = _env_config(args)  # validates before anything is traced
 
     import jax
@@ -115,10 +125,8 @@ def _parse_orientations(text: str) -> tuple[int, ...]:
 
 def collect(args: argparse.Namespace) -> int:
     """Run a planner, physics-label the buffered boxes of uniformly sampled visited states, append to a dataset."""
-    for name, low in (("states", 1), ("draws", 1), ("iteration", 0), ("episodes_per_batch", 1),
-                      ("states_per_episode", 1)):
-        if getattr(args, name) < low:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    _check_ranges(args, {"states": (1, None), "draws": (1, None), "iteration": INT32_RANGE, "seed": SEED_RANGE,
+                         "episodes_per_batch": (1, None), "states_per_episode": (1, None)})
     orientations = _parse_orientations(args.orientations)
     config = _env_config(args)
 
@@ -145,23 +153,33 @@ def collect(args: argparse.Namespace) -> int:
     # The CoM mask costs ~40 % of a step: built only when the policy or the judge reads it.
     env = Palletization(config, stability=args.stability, with_com_mask="com" in (args.mask, args.stability))
     planner = make_planner(args.policy, config, mask=args.mask)
-    labeller = Labeller(config, physics_config, devices=args.devices)  # all visible devices by default
     store = dataset.Dataset(args.out)
-    store.hashes()  # checks the index and every shard's checksum before any physics runs
-    start = time.perf_counter()
+    # Before any physics: the index and every shard's checksum, and that these samples fit --out.
+    stored = store.hashes()
+    store.check_fits([config.pallet_length, config.pallet_width], config.num_boxes, config.height_limit)
+    labeller = Labeller(config, physics_config, devices=args.devices)  # all visible devices by default
+    meta = {"policy": args.policy, "mask": args.mask, "stability": args.stability, "seed": args.seed,
+            "iteration": args.iteration, "states": args.states, "orientations": list(orientations),
+            "episodes_per_batch": args.episodes_per_batch, "states_per_episode": args.states_per_episode,
+            "physics": dataclasses.asdict(physics_config), "env": dataclasses.asdict(config),
+            "device": jax.devices()[0].device_kind}
+    start, written, batches = time.perf_counter(), [0], [0]
+
+    def write(batch) -> None:  # each labelled batch appended at once: a kill loses the batch in flight only
+        batches[0] += 1
+        written[0] += store.append(batch, config, {**meta, "batch": batches[0],
+                                                   "seconds": time.perf_counter() - start})
+
     with tqdm(total=args.states, desc=f"collect {args.policy}", unit="state") as bar:
         samples = dataset.collect(
             jax.random.key(args.seed), env, planner, args.states, labeller, source=args.policy,
             iteration=args.iteration, seed=args.seed, orientations=orientations,
             episodes_per_batch=args.episodes_per_batch, states_per_episode=args.states_per_episode,
-            progress=bar.update,
+            progress=bar.update, on_batch=write, stored=stored,
         )
     elapsed = time.perf_counter() - start
-    meta = {"policy": args.policy, "mask": args.mask, "stability": args.stability, "seed": args.seed,
-            "iteration": args.iteration, "states": args.states, "orientations": list(orientations),
-            "physics": dataclasses.asdict(physics_config), "env": dataclasses.asdict(config),
-            "device": jax.devices()[0].device_kind, "seconds": elapsed}
-    written = store.append(samples, config, meta)
+    written = written[0]
+    meta["seconds"] = elapsed
     summary = dataset.summarize(samples)
     rollouts = summary["simulated_cells"] * physics_config.num_draws
     summary.update({"written": written, "dataset_samples": len(store), "seconds": elapsed,
@@ -182,9 +200,7 @@ def collect(args: argparse.Namespace) -> int:
 
 def relabel(args: argparse.Namespace) -> int:
     """Label a dataset's samples again from their stored states, with fresh draws; resumable shard by shard."""
-    for name, low in (("draws", 1), ("pairs_per_call", 1)):
-        if getattr(args, name) < low:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    _check_ranges(args, {"draws": (1, None), "pairs_per_call": (1, None), "seed": SEED_RANGE})
     import os
 
     if os.path.abspath(args.data) == os.path.abspath(args.out):
@@ -213,6 +229,15 @@ def relabel(args: argparse.Namespace) -> int:
         history = meta.get("relabel") or []
         return history if isinstance(history, list) else [history]
 
+    target = dataset.Dataset(args.out)  # first: a wrong --out is refused before any planning
+    done = target.hashes()  # checks the output's shards; a rerun skips the shards already written
+    wanted = {"from": os.path.abspath(args.data), "draws": args.draws, "add": args.add, "seed": args.seed,
+              "pairs_per_call": args.pairs_per_call}
+    for entry in target.shards:
+        last = (history_of(entry.get("meta", {})) or [{}])[-1]
+        if {name: last.get(name) for name in wanted} != wanted:
+            raise ValueError(f"--out {args.out} holds shard {entry['file']} relabelled with "
+                             f"{ {name: last.get(name) for name in wanted} }, not {wanted}: use another --out")
     tasks = []
     for number, entry in enumerate(source.shards):
         meta = entry.get("meta", {})
@@ -220,6 +245,8 @@ def relabel(args: argparse.Namespace) -> int:
             raise ValueError(f"shard {entry['file']} of {args.data} does not record the env and physics "
                              "configs it was collected with (meta 'env', 'physics')")
         arrays = source.read_shard(entry)
+        if set(arrays["sample_hash"].tolist()) <= done:
+            continue  # written by an earlier run of the same command
         env = {k: tuple(map(tuple, v)) if k == "box_sizes" else tuple(v) if isinstance(v, list) else v
                for k, v in meta["env"].items()}
         physics = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["physics"].items()}
@@ -235,23 +262,12 @@ def relabel(args: argparse.Namespace) -> int:
             samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
             dataset.check_planned_cells(labeller_for(env_config, physics_config), samples, env_config, entry["file"])
         tasks.append((number, entry, meta, env_config, physics_config))  # arrays read again below: no hoard
-    target = dataset.Dataset(args.out)
-    done = target.hashes()  # checks the output's shards; a rerun skips the shards already written
-    wanted = {"from": os.path.abspath(args.data), "draws": args.draws, "add": args.add, "seed": args.seed,
-              "pairs_per_call": args.pairs_per_call}
-    for entry in target.shards:
-        last = (history_of(entry.get("meta", {})) or [{}])[-1]
-        if {name: last.get(name) for name in wanted} != wanted:
-            raise ValueError(f"--out {args.out} holds shard {entry['file']} relabelled with "
-                             f"{ {name: last.get(name) for name in wanted} }, not {wanted}: use another --out")
     key = dataset.relabel_key(args.seed)
     start, written, rollouts, summary = time.perf_counter(), 0, 0, []
     with tqdm(total=len(source), desc="relabel", unit="sample") as bar:
+        bar.update(len(source) - sum(int(entry["num_samples"]) for _, entry, *_ in tasks))  # done before
         for number, entry, meta, env_config, physics_config in tasks:
             arrays = source.read_shard(entry)
-            if set(arrays["sample_hash"].tolist()) <= done:
-                bar.update(int(entry["num_samples"]))
-                continue
             labeller = labeller_for(env_config, physics_config)
             samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
             # The shard's checksum keys its draws too: relabelling a relabelled shard with the same
@@ -279,9 +295,7 @@ def relabel(args: argparse.Namespace) -> int:
 
 def train_mask(args: argparse.Namespace) -> int:
     """Train the U-Net mask on a dataset's train split, early-stopping on validation IoU; resumes from --out."""
-    for name, low in (("epochs", 1), ("batch_size", 1), ("patience", 1)):
-        if getattr(args, name) < low:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    _check_ranges(args, {"epochs": (1, None), "batch_size": (1, None), "patience": (1, None), "seed": SEED_RANGE})
     if not args.lr > 0:
         raise ValueError(f"--lr must be > 0, got {args.lr}")
     if not 0.0 <= args.validation_fraction < 1.0:
@@ -298,6 +312,10 @@ def train_mask(args: argparse.Namespace) -> int:
         raise ValueError(f"--data {args.data} holds no samples")
     train_samples = dataset.split(samples, "train", args.validation_fraction)
     validation_samples = dataset.split(samples, "validation", args.validation_fraction)
+    # The split is by episode, but one input (say, the empty pallet) can open episodes on both sides:
+    # validation keeps only inputs the training split lacks, so early stopping is not flattered.
+    validation_samples, shared = dataset.without_inputs(
+        validation_samples, set(dataset.model_input_keys(train_samples).tolist()))
     length, width = samples.grid
     model_config = mask_model.MaskModelConfig(length, width, store.height_limit or args.height_limit,
                                               features=tuple(args.features), extra_inputs=tuple(args.extra_inputs),
@@ -308,7 +326,10 @@ def train_mask(args: argparse.Namespace) -> int:
                                           patience=args.patience, positive_weight=args.positive_weight,
                                           seed=args.seed, augment=args.augment)
     print(f"data={args.data}: {len(train_samples)} train / {len(validation_samples)} validation samples "
-          f"(split by episode), grid {length}x{width}, H={model_config.height_limit}")
+          f"(split by episode; {shared} validation samples whose input training holds dropped), "
+          f"grid {length}x{width}, H={model_config.height_limit}")
+    if not len(validation_samples):
+        print("  warning: no validation samples: early stopping and the best epoch go by training loss")
     model = mask_model.MaskModel(model_config)
     result = mask_model.train(model, train_samples, validation_samples, train_config, checkpoint_dir=args.out,
                               extra_config={"data": os.path.abspath(args.data),
@@ -408,7 +429,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.handler(args)
-    except ValueError as error:
+    except (ValueError, FileNotFoundError) as error:  # bad input, named: no traceback
         print(f"palletjax {args.command}: error: {error}", file=sys.stderr)
         return 2
 

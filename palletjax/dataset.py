@@ -30,6 +30,7 @@ import io
 import json
 import os
 import re
+from types import SimpleNamespace
 from typing import Callable, Iterable
 
 import jax
@@ -40,7 +41,7 @@ from flax import struct
 from palletjax import geometry
 from palletjax.env import Palletization
 from palletjax.heuristics import Planner
-from palletjax.io import atomic_write_bytes, atomic_write_json
+from palletjax.io import TEMPORARY_PREFIX, atomic_write_bytes, atomic_write_json
 from palletjax.rollout import make_visited_states
 from palletjax.types import ORIENTATIONS, EnvConfig, EnvState
 
@@ -142,7 +143,38 @@ def make_samples(**fields) -> Samples:
         shape = arrays[name].shape
         if shape != (count, *trailing):
             raise ValueError(f"Samples.{name} must have shape {(count, *trailing)} (M={count}), got {shape}")
+    _check_values(fields, arrays, boxes)
     return Samples(**arrays)
+
+
+def _check_values(given: dict, arrays: dict, boxes: int) -> None:
+    """Raises ValueError naming the first field outside its allowed range (checked on what was given,
+    so an integer field handed 0.7 or 2**31 is refused, not truncated or wrapped by the cast)."""
+    for name, dtype in FIELD_DTYPES.items():
+        if dtype in ("int32", "int64") and arrays[name].size:
+            value = np.asarray(given[name])
+            if not (np.issubdtype(value.dtype, np.integer) or np.issubdtype(value.dtype, np.bool_)
+                    or np.array_equal(value, np.round(value))):
+                raise ValueError(f"Samples.{name} must hold integers, got {value.dtype} values such as "
+                                 f"{value.reshape(-1)[np.nonzero(value.reshape(-1) != np.round(value.reshape(-1)))[0][0]]}")
+            info = np.iinfo(dtype)
+            if value.min() < info.min or value.max() > info.max:
+                raise ValueError(f"Samples.{name} must lie in {info.min}..{info.max} ({dtype}), got "
+                                 f"{value.min()}..{value.max()}")
+    ranges = {  # field: (low, high), inclusive
+        "probability": (0.0, 1.0), "num_draws": (1, None), "heightmap": (0, None), "box_dims": (1, None),
+        "box_mass": (0.0, None), "slot": (0, None), "orientation": (0, 5), "num_placed": (0, boxes),
+        "iteration": (0, None), "episode_step": (0, None), "placed_masses": (0.0, None),
+    }  # fmt: skip
+    for name, (low, high) in ranges.items():
+        value = arrays[name]
+        if not value.size:
+            continue
+        if np.issubdtype(value.dtype, np.floating) and not np.isfinite(value).all():
+            raise ValueError(f"Samples.{name} must be finite, got {value[~np.isfinite(value)][0]}")
+        if (low is not None and value.min() < low) or (high is not None and value.max() > high):
+            allowed = f"{low}..{high}" if high is not None else f">= {low}"
+            raise ValueError(f"Samples.{name} must be {allowed}, got values {value.min()}..{value.max()}")
 
 
 def concatenate(parts: Iterable[Samples]) -> Samples:
@@ -153,16 +185,23 @@ def concatenate(parts: Iterable[Samples]) -> Samples:
     return jax.tree.map(lambda *fields: np.concatenate(fields), *parts)
 
 
-def sample_hashes(samples: Samples) -> np.ndarray:
-    """(M,) hex sha256 of each sample's identity: heightmap, oriented box and mass, and the placed boxes."""
+IDENTITY_FIELDS = ("heightmap", "box_dims", "box_mass", "num_placed", "placed_corner", "placed_dims", "placed_masses")
+
+
+def sample_hashes(samples) -> np.ndarray:
+    """(M,) hex sha256 of each sample's identity: heightmap, oriented box and mass, and the placed boxes.
+
+    `samples`: anything with the `IDENTITY_FIELDS` as (M, ...) arrays (Samples, or a state batch's
+    fields before labelling); each is cast to its stored dtype first, so the hash does not depend
+    on the dtypes a caller happened to use.
+    """
+    parts = {name: np.asarray(getattr(samples, name)).astype(FIELD_DTYPES[name]) for name in IDENTITY_FIELDS}
     hashes = []
-    for i in range(len(samples)):
-        n = int(samples.num_placed[i])
+    for i in range(len(parts["heightmap"])):
+        n = int(parts["num_placed"][i])
         digest = hashlib.sha256()
-        for part in (
-            samples.heightmap[i], samples.box_dims[i], samples.box_mass[i], samples.num_placed[i],
-            samples.placed_corner[i, :n], samples.placed_dims[i, :n], samples.placed_masses[i, :n],
-        ):  # fmt: skip
+        for name in IDENTITY_FIELDS:
+            part = parts[name][i, :n] if name.startswith("placed_") else parts[name][i]
             digest.update(np.ascontiguousarray(part).tobytes())
         hashes.append(digest.hexdigest())
     return np.asarray(hashes, dtype="U64")
@@ -302,11 +341,13 @@ class Dataset:
         return sum(int(shard["num_samples"]) for shard in self.index["shards"])
 
     def orphans(self) -> list[str]:
-        """Shard files in the folder that the index does not name (left by a crash mid-append)."""
+        """Files a crash or kill mid-append left in the folder: shards the index does not name, and
+        temporary files of a write cut short before its rename. Safe to delete; nothing reads them."""
         if not os.path.isdir(self.path):
             return []
         named = {shard["file"] for shard in self.index["shards"]}
-        return sorted(name for name in os.listdir(self.path) if _SHARD_PATTERN.match(name) and name not in named)
+        return sorted(name for name in os.listdir(self.path)
+                      if (_SHARD_PATTERN.match(name) and name not in named) or name.startswith(TEMPORARY_PREFIX))
 
     def read_shard(self, entry: dict) -> dict[str, np.ndarray]:
         """One shard's arrays, after checking the file against the index's sha256 and sample count."""
@@ -364,6 +405,19 @@ class Dataset:
         """H of the pallet the samples come from (normalises heights for the model); None if empty."""
         return self.index.get("height_limit")
 
+    def check_fits(self, grid, max_boxes: int, height_limit: int | None = None) -> None:
+        """Raises ValueError unless samples of this grid [L, W], box count B and height limit H (None:
+        any) could be appended: callers check before any physics runs, not after."""
+        grid = list(grid)
+        if self.index["grid"] is not None and (self.index["grid"] != grid or self.index["max_boxes"] != max_boxes):
+            raise ValueError(
+                f"samples have grid {grid} and {max_boxes} boxes, the dataset at {self.path} has "
+                f"{self.index['grid']} and {self.index['max_boxes']}"
+            )
+        stored = self.index.get("height_limit")
+        if height_limit is not None and stored is not None and height_limit != stored:
+            raise ValueError(f"env_config.height_limit is {height_limit}, the dataset at {self.path} has {stored}")
+
     def append(self, samples: Samples, env_config: EnvConfig | None = None, meta: dict | None = None) -> int:
         """Write the samples not already stored as a new shard; returns how many were written.
 
@@ -375,19 +429,18 @@ class Dataset:
         """
         if len(samples) == 0:
             return 0
+        samples = make_samples(**{name: getattr(samples, name) for name in FIELDS})  # stored dtypes, checked
         grid, boxes = list(samples.grid), samples.max_boxes
-        height = None if env_config is None else int(env_config.height_limit)
         if env_config is not None and [env_config.pallet_length, env_config.pallet_width] != grid:
             env_grid = [env_config.pallet_length, env_config.pallet_width]
             raise ValueError(f"samples have grid {grid} but env_config has {env_grid}")
-        if self.index["grid"] is not None and (self.index["grid"] != grid or self.index["max_boxes"] != boxes):
-            raise ValueError(
-                f"samples have grid {grid} and {boxes} boxes, the dataset at {self.path} has "
-                f"{self.index['grid']} and {self.index['max_boxes']}"
-            )
+        self.check_fits(grid, boxes, None if env_config is None else int(env_config.height_limit))
         stored_height = self.index.get("height_limit")
-        if height is not None and stored_height is not None and height != stored_height:
-            raise ValueError(f"env_config.height_limit is {height}, the dataset at {self.path} has {stored_height}")
+        height = stored_height if env_config is None else int(env_config.height_limit)
+        try:  # the index entry is encoded before the shard is written: bad meta leaves no orphan shard
+            json.dumps(meta or {})
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"append meta must be JSON-serialisable: {error}") from error
         hashes = sample_hashes(samples)
         keep = first_occurrences(hashes, exclude=self.hashes())
         if not keep.any():
@@ -401,7 +454,7 @@ class Dataset:
         entry = {"file": name, "num_samples": len(samples), "sha256": digest, "bytes": len(data),
                  "meta": meta or {}}
         index = {**self.index, "grid": grid, "max_boxes": boxes, "shards": [*self.index["shards"], entry],
-                 "height_limit": stored_height if height is None else height}
+                 "height_limit": height}
         os.makedirs(self.path, exist_ok=True)
         atomic_write_bytes(os.path.join(self.path, name), data)
         atomic_write_json(self.index_path, index)
@@ -492,6 +545,8 @@ def collect(
     episodes_per_batch: int = 32,
     states_per_episode: int = 4,
     progress: Callable[[int], None] | None = None,
+    on_batch: Callable[[Samples], None] | None = None,
+    stored: set[str] | frozenset[str] = frozenset(),
 ) -> Samples:
     """Run `policy` in `env`, sample visited states uniformly, and physics-label their buffered boxes.
 
@@ -510,7 +565,13 @@ def collect(
       source, iteration, seed: metadata stored with every sample (and keying the split).
       orientations: orientation indices 0..5 to label for each box.
       progress: called with the number of states labelled after each batch.
-    Returns: Samples (deduplicated); empty if no drawn state had a feasible placement.
+      on_batch: called with each batch's new samples once labelled (say, `Dataset.append`, so a kill
+        loses at most the batch in flight).
+      stored: `sample_hashes` already stored: a batch whose samples all have one is not labelled
+        again and yields nothing. The batches' keys do not depend on the labels, so rerunning a
+        killed collection with the same arguments and `stored=Dataset.hashes()` redoes only the
+        batches it had not written.
+    Returns: the new Samples (deduplicated); empty if no drawn state had a feasible placement.
     """
     config = env.config
     if num_states < 1:
@@ -547,6 +608,12 @@ def collect(
         dims = np.asarray(dims, np.int32).reshape(-1, 3)
         geometric = _in_buckets(geometric_masks, pair_states.heightmap, dims)
         feasible = geometric.reshape(len(rows), -1).any(axis=1)
+        if feasible.any() and stored:  # identities need no labels: a batch already written is skipped
+            candidates = {**{name: getattr(pair_states, name)[feasible] for name in
+                             ("heightmap", "num_placed", "placed_corner", "placed_dims", "placed_masses")},
+                          "box_dims": dims[feasible], "box_mass": np.asarray(masses, np.float32)[feasible]}
+            if set(sample_hashes(SimpleNamespace(**candidates)).tolist()) <= stored:
+                feasible[:] = False
         if feasible.any():
             chosen = np.nonzero(feasible)[0]
             pair_states = jax.tree.map(lambda leaf: leaf[chosen], pair_states)
@@ -574,6 +641,8 @@ def collect(
                 placed_quaternion=pair_states.placed_quaternion,
                 num_placed=pair_states.num_placed,
             ))  # fmt: skip
+            if on_batch is not None:
+                on_batch(deduplicate(parts[-1]))
         remaining -= quota
         batch += 1
         if progress is not None:

@@ -4,28 +4,37 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
+import secrets
 from typing import Any
+
+TEMPORARY_PREFIX = ".tmp-"  # a kill between writing and renaming leaves such a file behind, nothing else
 
 
 def atomic_write_bytes(path: str, data: bytes) -> None:
-    """Write `data` to a temporary file in the same folder, fsync it, then rename it over `path`."""
+    """Write `data` to a temporary file in the same folder, fsync it, rename it over `path`, fsync the folder.
+
+    The temporary file is created with mode 0o666 less the process's umask (a new file's usual mode),
+    without changing the umask; the folder's fsync makes the rename itself survive a power loss.
+    """
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(prefix=".tmp-", dir=directory)
+    temporary = os.path.join(directory, f"{TEMPORARY_PREFIX}{secrets.token_hex(8)}-{os.path.basename(path)}")
     try:
+        handle = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
         with os.fdopen(handle, "wb") as file:
             file.write(data)
             file.flush()
             os.fsync(file.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(temporary, 0o666 & ~umask)  # mkstemp makes 0600; give the usual mode of a new file
         os.replace(temporary, path)
     except BaseException:
         if os.path.exists(temporary):
             os.remove(temporary)
         raise
+    folder = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(folder)
+    finally:
+        os.close(folder)
 
 
 def atomic_write_json(path: str, payload: Any) -> None:

@@ -574,7 +574,13 @@ def train(
     params = model.init(jax.random.PRNGKey(config.seed))
     opt_state = optimizer.init(params)
     best_params, history, step, start_epoch = params, [], 0, 0
-    best_iou, best_epoch, stale = -1.0, 0, 0
+    best_iou, best_epoch, stale = None, 0, 0  # best_iou: validation IoU, or -train loss without validation
+    validation_count = len(validation_data.heightmap) if validation_data is not None else 0
+    # What a resumed run must share with the saved one (epochs and patience may grow), its data's size included.
+    resumable = {**{f"train.{name}": value for name, value in dataclasses.asdict(config).items()
+                    if name not in ("epochs", "patience")},
+                 **{f"extra.{name}": value for name, value in (extra_config or {}).items()},
+                 "samples": [count, validation_count]}
 
     checkpointer = checkpoint.Checkpointer(checkpoint_dir) if checkpoint_dir else None
     if checkpointer is not None and checkpointer.latest_step() is not None:
@@ -584,6 +590,16 @@ def train(
             raise ValueError(
                 f"checkpoint in {checkpoint_dir} is for model {saved['model']}, not {model.config.to_json()}"
             )
+        saved_resumable = {**{f"train.{name}": value for name, value in saved["train"].items()},
+                           **{f"extra.{name}": value for name, value in saved.get("extra", {}).items()},
+                           "samples": saved.get("samples", resumable["samples"])}  # older ones lack it
+        differ = {name: (saved_resumable.get(name), value) for name, value in resumable.items()
+                  if saved_resumable.get(name) != value}
+        differ.update({name: (value, None) for name, value in saved_resumable.items()
+                       if name.startswith("extra.") and name not in resumable})
+        if differ:
+            raise ValueError(f"checkpoint in {checkpoint_dir} was trained with other settings or data "
+                             f"(saved, now: {differ}): resume with the same ones, or use another folder")
         params, opt_state, best_params = state["params"], state["opt_state"], state["best_params"]
         step = int(state["step"])
         history, best_iou = saved["history"], saved["best_iou"]
@@ -592,7 +608,6 @@ def train(
             log(f"resumed from {checkpoint_dir} at epoch {start_epoch}, step {step}")
 
     stopped = stale >= config.patience
-    validation_count = len(validation_data.heightmap) if validation_data is not None else 0
     for epoch in range(start_epoch, config.epochs):
         if stopped:
             break
@@ -616,7 +631,7 @@ def train(
             iou = metrics["iou"]
         else:  # no validation split: judge by training loss
             iou = -train_loss
-        if iou > best_iou:
+        if best_iou is None or iou > best_iou:
             best_iou, best_epoch, stale, best_params = iou, epoch + 1, 0, params
         else:
             stale += 1
@@ -638,6 +653,7 @@ def train(
                     "best_iou": best_iou,
                     "best_epoch": best_epoch,
                     "stale_epochs": stale,
+                    "samples": resumable["samples"],
                 },
             )
     if checkpointer is not None:
@@ -647,7 +663,7 @@ def train(
 
 def load_trained(directory: str, step: int | None = None) -> tuple[MaskModel, Any, dict]:
     """-> (model, best params, saved JSON) from a `train` checkpoint folder."""
-    with checkpoint.Checkpointer(directory) as checkpointer:
+    with checkpoint.Checkpointer(directory, create=False) as checkpointer:
         saved = checkpointer.restore_config(step)
         model = MaskModel(MaskModelConfig.from_json(saved["model"]))
         params = model.init(jax.random.PRNGKey(0))

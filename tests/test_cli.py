@@ -56,13 +56,20 @@ def test_evaluate_writes_a_report_and_a_picture(tmp_path, capsys):
         (["--box-counts", "2", "2"], "box_counts has 2 entries but box_sizes has 5"),
         (["--pallet", "5", "5", "5"], "box_sizes[0]=(10, 8, 6) fits the 5x5x5 pallet in no orientation"),
         (["--episodes", "0"], "--episodes must be >= 1"),
+        (["--seed", str(2**32)], "--seed must be in 0..4294967295"),  # jax would read it as seed 0
+        (["collect", "--out", "unused", "--iteration", str(2**31)], "--iteration must be in 0..2147483647"),
+        (["collect", "--out", "unused", "--seed", "-1"], "--seed must be in 0..4294967295"),
+        (["relabel", "--data", "a", "--out", "b", "--seed", str(2**32)], "--seed must be in 0..4294967295"),
+        (["train-mask", "--data", "a", "--out", "b", "--seed", str(2**40)], "--seed must be in 0..4294967295"),
     ],
 )
 def test_bad_arguments_exit_with_code_2_and_name_the_field(argv, field, capsys):
-    assert cli.main(["evaluate", *argv]) == 2
+    command = argv[0] if argv[0] in ("collect", "relabel", "train-mask") else "evaluate"
+    assert cli.main(argv if command != "evaluate" else ["evaluate", *argv]) == 2
     error = capsys.readouterr().err
-    assert error.startswith("palletjax evaluate: error:")
+    assert error.startswith(f"palletjax {command}: error:")
     assert field in error
+    assert not os.path.exists("unused")  # refused before anything is written
 
 
 def test_unknown_planner_is_an_argparse_error(capsys):

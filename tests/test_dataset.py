@@ -23,7 +23,7 @@ from palletjax.cli import main
 from palletjax.dataset import Dataset, DatasetError
 from palletjax.env import Palletization
 from palletjax.heuristics import make_planner
-from palletjax.physics import Labels, plan_cells, PhysicsConfig
+from palletjax.physics import Labeller, Labels, plan_cells, PhysicsConfig
 from palletjax.types import EnvConfig
 
 from conftest import replay_heightmap
@@ -181,12 +181,15 @@ def test_crash_between_shard_and_index_leaves_an_ignored_orphan(tmp_path, monkey
     assert len(calls) == 2
     assert (tmp_path / "index.json").read_bytes() == index_before
     reopened = Dataset(str(tmp_path))
-    assert len(reopened.orphans()) == 1
+    orphans = reopened.orphans()
+    assert len(orphans) == 1
     assert_samples_equal(reopened.load(), synthetic(3, seed=1))
     # A kill inside atomic_write_bytes can also leave a temporary file: it is ignored too.
     (tmp_path / ".tmp-abandoned").write_bytes(b"half a shard")
     assert_samples_equal(Dataset(str(tmp_path)).load(), synthetic(3, seed=1))
-    # The retried append succeeds (its shard name is taken by the orphan's identical bytes).
+    assert Dataset(str(tmp_path)).orphans() == sorted([*orphans, ".tmp-abandoned"])
+    # The retried append succeeds (its shard takes the orphan's name, or another if the zip's
+    # timestamps made other bytes: either way the index names only what it wrote).
     assert reopened.append(synthetic(2, seed=2)) == 4
     expected = dataset.concatenate([synthetic(3, seed=1), synthetic(2, seed=2)])
     assert_samples_equal(Dataset(str(tmp_path)).load(), expected)
@@ -228,6 +231,36 @@ def test_make_samples_names_the_bad_field():
         dataset.make_samples(**{**fields, "probability": np.zeros((2, 6, 4))})
     with pytest.raises(ValueError, match="missing"):
         dataset.make_samples(**{k: v for k, v in fields.items() if k != "seed"})
+    # Values outside a field's range are refused by name, not stored (or truncated, or wrapped).
+    for name, value, message in (
+        ("probability", np.where(fields["geometric"], np.nan, 0.0), "probability must be finite"),
+        ("probability", fields["probability"] + 1.5, r"probability must be 0.0..1.0"),
+        ("orientation", fields["orientation"] * 0 + 9, "orientation must be 0..5"),
+        ("num_placed", fields["num_placed"] * 0 + BOXES + 1, f"num_placed must be 0..{BOXES}"),
+        ("num_draws", fields["num_draws"] * 0, "num_draws must be >= 1"),
+        ("heightmap", fields["heightmap"] + 0.7, "heightmap must hold integers"),
+        ("iteration", np.full(fields["iteration"].shape, 2**31, np.int64), "iteration must lie in"),
+    ):  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            dataset.make_samples(**{**fields, name: value})
+
+
+def test_append_stores_the_dtypes_it_hashes_and_refuses_bad_meta_before_writing(tmp_path):
+    store = Dataset(str(tmp_path))
+    samples = synthetic(2)
+    assert store.append(samples) == 4
+    # The same samples in the caller's other dtypes are the same samples: nothing new is written.
+    wider = samples.replace(box_mass=samples.box_mass.astype(np.float64), heightmap=samples.heightmap.astype(np.int64))
+    assert np.array_equal(dataset.sample_hashes(wider), dataset.sample_hashes(samples))
+    assert store.append(wider) == 0 and len(Dataset(str(tmp_path))) == 4
+    before = folder_snapshot(str(tmp_path))
+    with pytest.raises(ValueError, match="meta must be JSON-serialisable"):
+        store.append(synthetic(1, seed=9), meta={"states": np.int64(5)})
+    assert folder_snapshot(str(tmp_path)) == before  # no orphan shard, no new index
+    # A folder's fit is checked on its own, before any physics (collect does).
+    store.check_fits(GRID, BOXES, None)
+    with pytest.raises(ValueError, match="the dataset at"):
+        store.check_fits((7, 5), BOXES)
 
 
 # -- the split -----------------------------------------------------------------------------------
@@ -384,6 +417,17 @@ def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
     decided = samples.geometric & ~samples.simulated
     assert np.all(np.isin(samples.probability[decided], [0.0, 1.0])) and np.any(samples.probability[decided] == 1.0)
     assert samples.simulated.any()  # some cells did go through MJX
+    # Every labelled batch is appended as it is done, so a rerun of a killed collection redoes only
+    # the batches not written: here, all were, and it labels nothing.
+    labelled = []
+    monkeypatch.setattr(Labeller, "label", lambda self, *args, **kwargs: labelled.append(1))
+    assert main(argv) == 0 and not labelled
+    assert json.load(open(tmp_path / "summary.json"))["written"] == 0 and len(Dataset(str(tmp_path / "data"))) == len(samples)
+    # Samples of another pallet do not fit the folder: refused before any physics.
+    other = ["--pallet", "10", "10", "12"]
+    assert main([*argv[: argv.index("--pallet")], *other, *argv[argv.index("--pallet") + 4 :]]) == 2
+    assert "the dataset at" in capsys.readouterr().err and not labelled
+    monkeypatch.undo()
 
     # `relabel` from the stored states, same physics (read from the shard's meta), fresh draws: once
     # replacing the labels, once pooled with them under the same seed (so the same fresh draws).
@@ -406,7 +450,7 @@ def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
         jax.config.update("jax_cpu_enable_async_dispatch", True)
     assert json.load(open(tmp_path / "pooled.json"))["written"] == 0
     shards = [entry["file"] for entry in Dataset(str(tmp_path / "data")).shards]
-    assert checks == shards * 2  # the pooled run and its rerun: each shard planned once
+    assert checks == shards  # the pooled run plans each shard once; its rerun finds them written, plans none
     fresh, pooled = Dataset(str(tmp_path / "fresh")).load(), Dataset(str(tmp_path / "pooled")).load()
     assert np.all(fresh.num_draws == 2) and np.all(pooled.num_draws == 4)
     np.testing.assert_array_equal(fresh.simulated, samples.simulated)

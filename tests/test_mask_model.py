@@ -303,6 +303,10 @@ def test_checkpoint_round_trip(tmp_path):
         assert empty.latest_step() is None
         with pytest.raises(FileNotFoundError):
             empty.restore(template)
+    # Reading a mistyped folder fails by name and creates nothing.
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        mask_model.load_trained(str(tmp_path / "typo"))
+    assert not (tmp_path / "typo").exists()
 
 
 def test_a_model_config_of_an_older_version_matches_the_current_one():
@@ -336,6 +340,27 @@ def test_training_resumes_from_the_last_checkpoint(tmp_path):
     # Nothing left to do: a further call neither trains nor changes the step.
     again = mask_model.train(model, train, validation, config, checkpoint_dir=run, progress=False, log=None)
     assert again.step == 6 and len(again.history) == 3
+    # Resuming with other settings or other data would not be the run the checkpoint began: refused.
+    for changed, data, name in ((dataclasses.replace(config, learning_rate=1e-3), train, "train.learning_rate"),
+                                (dataclasses.replace(config, augment=True), train, "train.augment"),
+                                (config, scenes.take(np.arange(3)), "samples")):
+        with pytest.raises(ValueError, match=f"other settings or data.*{name}"):
+            mask_model.train(model, data, validation, changed, checkpoint_dir=run, progress=False, log=None)
+    with pytest.raises(ValueError, match="extra.data"):
+        mask_model.train(model, train, validation, config, checkpoint_dir=run, progress=False, log=None,
+                         extra_config={"data": "/elsewhere"})
+
+
+def test_without_validation_data_the_best_epoch_goes_by_training_loss_even_above_one():
+    scenes = hand_built_scenes(4, seed=3)
+    model = MaskModel(TINY_MODEL)
+    # A heavy stable-class weight puts the loss above 1 (where a best score started at -1 never moved).
+    config = TrainConfig(epochs=1, batch_size=4, learning_rate=3e-3, patience=10, positive_weight=8.0)
+    result = mask_model.train(model, scenes, None, config, progress=False, log=None)
+    assert result.history[0]["train/loss"] > 1.0
+    assert result.best_epoch == 1 and not result.stopped_early
+    initial = model.init(jax.random.PRNGKey(config.seed))
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(result.params), jax.tree.leaves(initial)))
 
 
 def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
