@@ -54,7 +54,10 @@ def _reference_task(task):
     return physics.reference_stability(state, dims, mass, cells, noise, env_config, config)
 
 
-def _warm(_):
+def _warm(barrier) -> int:
+    """Returns once every worker of the pool has started one: each has imported jax, mujoco and
+    palletjax before the timed map begins."""
+    barrier.wait()
     return os.getpid()
 
 
@@ -76,8 +79,9 @@ def reference_rate(chosen, dims, masses, plan, env_config, config, params, worke
         tasks.append((state, np.asarray(dims[p]), float(masses[p]), cells, tuple(np.asarray(v) for v in noise),
                       env_config, config))
     context = multiprocessing.get_context("spawn")
-    with context.Pool(workers) as pool:
-        pool.map(_warm, range(workers * 2))
+    with context.Manager() as manager, context.Pool(workers) as pool:
+        barrier = manager.Barrier(workers)  # a worker waits in it until all have arrived: one task each
+        assert len(set(pool.map(_warm, [barrier] * workers, chunksize=1))) == workers
         start = time.perf_counter()
         results = pool.map(_reference_task, tasks, chunksize=1)
         seconds = time.perf_counter() - start
@@ -169,8 +173,11 @@ def main(argv=None) -> int:
                 pick = (rng.permutation(simulated)[:cells_per_call] if simulated >= cells_per_call
                         else np.resize(np.arange(simulated), cells_per_call))
                 batch = (pair[pick], x[pick] * env_config.pallet_width + y[pick])
+                # The first call with the timed call's own key: with the early exit, which tail widths
+                # a call narrows to depends on the draws, so another key could leave one to compile
+                # inside the timed call.
                 start = time.perf_counter()
-                labeller.rollout_cells(jax.random.key(1), chosen, dims, masses, *batch)
+                labeller.rollout_cells(jax.random.key(2), chosen, dims, masses, *batch)
                 first = time.perf_counter() - start
                 start = time.perf_counter()
                 stable = labeller.rollout_cells(jax.random.key(2), chosen, dims, masses, *batch)
@@ -201,7 +208,7 @@ def main(argv=None) -> int:
         # End to end at the largest batch, K = 1: plan, compaction, rollouts, scatter.
         config = dataclasses.replace(base, num_draws=1, max_rollouts_per_call=max(args.chunks), early_exit=True)
         labeller = labellers.setdefault(config, physics.Labeller(env_config, config, params))
-        labeller.label(jax.random.key(3), chosen, dims, masses)
+        labeller.label(jax.random.key(4), chosen, dims, masses)  # the timed call's key: all compiled
         start = time.perf_counter()
         labels = labeller.label(jax.random.key(4), chosen, dims, masses)
         jax.block_until_ready(labels.probability)

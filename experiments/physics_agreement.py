@@ -58,17 +58,21 @@ def _reference_task(task):
     return physics.reference_stability(*task)
 
 
-def classification(predicted: np.ndarray, truth: np.ndarray) -> dict:
-    """Stable-class IoU, precision, recall and false-stable rate (predicted stable, truly unstable)."""
+def classification(predicted: np.ndarray, truth: np.ndarray, weight: np.ndarray | None = None) -> dict:
+    """Stable-class IoU, precision, recall and false-stable rate (predicted stable, truly unstable).
+
+    weight: (M,) cells each sampled cell stands for (None: one each); the counts are weighted sums.
+    """
     predicted, truth = predicted.astype(bool), truth.astype(bool)
-    tp = int(np.sum(predicted & truth))
-    fp = int(np.sum(predicted & ~truth))
-    fn = int(np.sum(~predicted & truth))
+    weight = np.ones(predicted.shape) if weight is None else np.asarray(weight, np.float64)
+    tp = float(np.sum(weight * (predicted & truth)))
+    fp = float(np.sum(weight * (predicted & ~truth)))
+    fn = float(np.sum(weight * (~predicted & truth)))
     return {
-        "iou": tp / max(1, tp + fp + fn),
-        "precision": tp / max(1, tp + fp),
-        "recall": tp / max(1, tp + fn),
-        "false_stable_rate": fp / max(1, int(np.sum(~truth))),
+        "iou": tp / max(1e-12, tp + fp + fn),
+        "precision": tp / max(1e-12, tp + fp),
+        "recall": tp / max(1e-12, tp + fn),
+        "false_stable_rate": fp / max(1e-12, float(np.sum(weight * ~truth))),
         "cells": int(predicted.size),
     }
 
@@ -192,6 +196,25 @@ def pool_reports(reports: list[dict], names: list[str]) -> dict:
     }
 
 
+def intervals(pooled: dict, confidence: float = 0.95) -> dict:
+    """Two-sided `confidence` intervals for the two targets' figures of a pooled report.
+
+    confident_agreement: Clopper-Pearson (exact binomial) over the pooled confident cells, as if
+    independent; mean_abs_dp: Student's t over the per-sample means (each sample one observation,
+    so cells that share a state, and states that share an episode, are not taken as independent).
+    """
+    from scipy.stats import beta, t
+
+    b, alpha = pooled["b_probability"], 1.0 - confidence
+    k, n = b["confident_agreeing"], b["confident_cells"]
+    low = float(beta.ppf(alpha / 2, k, n - k + 1)) if k > 0 else 0.0
+    high = float(beta.ppf(1 - alpha / 2, k + 1, n - k)) if k < n else 1.0
+    means = np.asarray(pooled["b_probability_per_sample"], np.float64)
+    spread = float(t.ppf(1 - alpha / 2, len(means) - 1) * means.std(ddof=1) / np.sqrt(len(means)))
+    return {"confidence": confidence, "confident_agreement": [low, high],
+            "mean_abs_dp_over_samples": [float(means.mean()) - spread, float(means.mean()) + spread]}
+
+
 def pool_main(paths: list[str], out: str | None) -> int:
     """`--pool`: reads the reports, pools them, prints a summary, writes `out` (if given)."""
     reports = []
@@ -207,6 +230,7 @@ def pool_main(paths: list[str], out: str | None) -> int:
         raise SystemExit(f"--pool: a report lacks the field {error} (not a physics_agreement.py report?)") from None
     except ValueError as error:
         raise SystemExit(str(error)) from None
+    pooled["intervals"] = intervals(pooled)
     b, c = pooled["b_probability"], pooled["c_noise_floor"]
     print(f"{pooled['samples']} samples pooled: {pooled['pairs']} pairs, {pooled['simulated_cells']} simulated cells, "
           f"{pooled['shortcut_cells_sampled']} shortcut cells ({pooled['shortcut_cells_agreeing_every_draw']} agreeing "
@@ -214,6 +238,10 @@ def pool_main(paths: list[str], out: str | None) -> int:
     print(f"(a) same draws {100 * pooled['a_same_draws']['all']:.2f} %; (b) mean |dP| {b['mean_abs_dp']:.4f} "
           f"(per sample {', '.join(f'{v:.4f}' for v in pooled['b_probability_per_sample'])}), confident "
           f"{b['confident_agreeing']} of {b['confident_cells']}; (c) C vs C mean |dP| {c['mean_abs_dp']:.4f}")
+    ci = pooled["intervals"]
+    print(f"95 % intervals: confident agreement {100 * ci['confident_agreement'][0]:.2f}-"
+          f"{100 * ci['confident_agreement'][1]:.2f} % (Clopper-Pearson); mean |dP| over the samples' means "
+          f"{ci['mean_abs_dp_over_samples'][0]:.4f}-{ci['mean_abs_dp_over_samples'][1]:.4f} (t)")
     for group, scores in pooled["by_source"].items():
         print(f"  {group:10s} {scores['cells']:4d} cells, mean |dP| {scores['mean_abs_dp']:.4f}, confident "
               f"{scores['confident_agreeing']} of {scores['confident_cells']}")
@@ -294,7 +322,7 @@ def main(argv=None) -> int:
         "solid": feasible & ~simulate & (decided > 0) & ~on_floor,
         "toppling": feasible & ~simulate & (decided == 0),
     }
-    pair_list, cell_list, kind_list = [], [], []
+    pair_list, cell_list, kind_list, weight_list = [], [], [], []
     for p in range(num_pairs):
         for kind, mask in kinds.items():
             xs, ys = np.nonzero(mask[p])
@@ -304,7 +332,9 @@ def main(argv=None) -> int:
                 pair_list.append(p)
                 cell_list.append(xs[i] * env_config.pallet_width + ys[i])
                 kind_list.append(kind)
+                weight_list.append(len(xs) / len(pick))  # the pair's cells of this kind each sampled cell stands for
     pair = np.asarray(pair_list, np.int32)
+    weight = np.asarray(weight_list, np.float64)
     cell = np.asarray(cell_list, np.int32)
     kind = np.asarray(kind_list)
     is_shortcut = kind != "simulated"
@@ -383,15 +413,25 @@ def main(argv=None) -> int:
         "d_masks": {},
         "by_source": {},
     }
-    # (d): all sampled cells; 'labeller' is what Labeller.label returns (shortcut cells 1).
+    # (d): all sampled cells; 'labeller' is what Labeller.label returns (shortcut cells 1). The cells
+    # are a stratified sample (per pair, `--cells` simulated and `--shortcut-cells` of each shortcut
+    # kind): "vs_denoised" counts each sampled cell once, "vs_denoised_weighted" weights it by the
+    # pair's cells of its kind it stands for, which scores the masks on every feasible cell.
     truth_denoised = p_ref >= 0.5
     truth_single = ref_same[:, 0]
+    # MJX's draw 0 has the noise of the reference's draw 0, one of the draws the denoised truth is
+    # made of: it is scored against the other K - 1 (the fresh C draw shares none).
+    truth_other_draws = ref_same[:, 1:].mean(1) >= 0.5 if args.draws > 1 else truth_denoised
     for name, predicted in (("support_rule", support[pair, x, y]), ("com_rule", com[pair, x, y]),
                             ("labeller_denoised", np.where(is_shortcut, decided[pair, x, y] >= 0.5, p_mjx >= 0.5)),
                             ("mjx_denoised", p_mjx >= 0.5), ("mjx_single_draw", mjx_stable[:, 0]),
                             ("reference_fresh_single_draw", ref_fresh[:, 0])):
-        report["d_masks"][name] = {"vs_denoised": classification(predicted, truth_denoised),
+        truth = truth_other_draws if name == "mjx_single_draw" else truth_denoised
+        report["d_masks"][name] = {"vs_denoised": classification(predicted, truth),
+                                   "vs_denoised_weighted": classification(predicted, truth, weight),
                                    "vs_single_draw": classification(predicted, truth_single)}
+    report["d_masks_truth"] = {"mjx_single_draw": "reference draws 1..K-1 (draw 0 shares its noise)",
+                               "others": "reference draws 0..K-1"}
     for name, (overrides, stable, seconds) in variants.items():
         p_variant = stable.mean(1)
         report["variants"][name] = {
@@ -425,9 +465,10 @@ def main(argv=None) -> int:
     print(f"(c) C vs C fresh draws: per draw {100 * report['c_noise_floor']['per_draw_agreement']:.2f} %, "
           f"mean |dP| {report['c_noise_floor']['mean_abs_dp']:.4f}")
     for name, scores in report["d_masks"].items():
-        d = scores["vs_denoised"]
+        d, w = scores["vs_denoised"], scores["vs_denoised_weighted"]
         print(f"(d) {name:28s} IoU {d['iou']:.3f} precision {d['precision']:.3f} recall {d['recall']:.3f} "
-              f"false-stable {d['false_stable_rate']:.3f}")
+              f"false-stable {d['false_stable_rate']:.3f}; weighted to every feasible cell: IoU {w['iou']:.3f} "
+              f"false-stable {w['false_stable_rate']:.3f}")
     for name, shortcut_report in report["shortcut_cells"].items():
         print(f"shortcut {name}: {shortcut_report}")
     for name, variant in report["variants"].items():

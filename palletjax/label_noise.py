@@ -3,10 +3,12 @@
 A cell's physics label is the fraction k / K of K noise draws that stayed stable, and the denoised
 label is k / K >= 0.5. Even a mask that knew every cell's true probability of stability p and said
 "stable" exactly where p >= 0.5 (the oracle) disagrees with such labels wherever p is near 0.5: with
-K = 16 a cell at p = 0.55 is labelled unstable 26 % of the time. The oracle's expected score is the
-expected ceiling of the IoU measured against these labels (a mask can beat it on one sample only
-by luck; with 8 of 16 counted stable, the best threshold on p is a hair below 0.5, which moves the
-IoU by under 0.001 on the held-out data).
+K = 16 a cell at p = 0.55 is labelled unstable 26 % of the time. The oracle's expected score is,
+to within a rounding, the expected ceiling of the IoU measured against these labels: a mask can
+beat it on one sample by luck, and in expectation only by another rule than p >= 0.5. The expected
+IoU is highest for the rule that says stable where a cell's chance q(p) of being labelled stable is
+at least IoU / (1 + IoU) (not 0.5: IoU is not accuracy); on the 58-sample held-out data (K = 16,
+8 of 16 counted stable) that is p >= 0.47 under the fitted prior, and it gains 0.00005 IoU.
 
 The true probabilities are unknown; what the labels tell is the histogram of counts k over the
 cells, and with it the distribution of p across cells (the prior) only in part: with K = 16 the fine
@@ -48,14 +50,29 @@ def _binomial_pmf(k: np.ndarray, n: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(pmf), pmf, 0.0)
 
 
-def count_histogram(probability: np.ndarray, draws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(U, 2) distinct (K, k) pairs and (U,) how many cells have each, from stable fractions and K."""
-    probability, draws = np.asarray(probability, np.float64).ravel(), np.asarray(draws, np.int64).ravel()
+def count_histogram(probability: np.ndarray, draws: np.ndarray, where: str = "label_ceiling"
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(U, 2) distinct (K, k) pairs and (U,) how many cells have each, from stable fractions and K.
+
+    Raises ValueError (prefixed by `where`) unless probability and draws are one non-empty shape,
+    every probability is finite and in [0, 1], every K >= 1, and probability x K is whole.
+    """
+    probability, draws = np.asarray(probability, np.float64).ravel(), np.asarray(draws).ravel()
+    if probability.shape != draws.shape or probability.size == 0:
+        raise ValueError(f"{where}: probability {probability.shape} and draws {draws.shape} must be one "
+                         "non-empty shape")
+    bad = ~np.isfinite(probability) | (probability < 0) | (probability > 1)
+    if bad.any():
+        cell = int(np.argmax(bad))
+        raise ValueError(f"{where}: probability must be finite and in [0, 1], got {probability[cell]} (cell {cell})")
+    if not np.issubdtype(draws.dtype, np.integer) or draws.min() < 1:
+        raise ValueError(f"{where}: draws must be whole numbers >= 1, got {draws.dtype} values from {draws.min()}")
+    draws = draws.astype(np.int64)
     successes = probability * draws
     rounded = np.round(successes)
     if np.any(np.abs(successes - rounded) > 1e-3):
         worst = int(np.argmax(np.abs(successes - rounded)))
-        raise ValueError(f"label_ceiling: probability {probability[worst]} is not a fraction of its draws "
+        raise ValueError(f"{where}: probability {probability[worst]} is not a fraction of its draws "
                          f"{draws[worst]} (cell {worst}): probability x draws must be whole")
     return np.unique(np.stack([draws, rounded.astype(np.int64)], axis=-1), axis=0, return_counts=True)
 
@@ -119,7 +136,7 @@ def split_half(probability: np.ndarray, draws: np.ndarray, threshold: float = 0.
     figure exactly, so every prior that fits them agrees with it. Cells with an odd K leave one draw out of both halves.
     Returns {"half_draws", "iou", "agreement", "cells"} (expectations over the random splits).
     """
-    pairs, counts = count_histogram(probability, draws)
+    pairs, counts = count_histogram(probability, draws, "split_half")
     both_sum = either_sum = agree_sum = 0.0
     halves = sorted({int(k) // 2 for k in pairs[:, 0]})
     if len(halves) != 1 or halves[0] < 1:
@@ -159,17 +176,12 @@ def label_ceiling(probability: np.ndarray, draws: np.ndarray, fresh_draws: tuple
     "ambiguous_fraction": NPMLE prior mass with p in [0.2, 0.8], "fit": EM's iterations and
     log-likelihood, and the inputs' sizes}.
     """
-    probability, draws = np.asarray(probability, np.float64).ravel(), np.asarray(draws).ravel()
-    if probability.shape != draws.shape or probability.size == 0:
-        raise ValueError(f"label_ceiling: probability {probability.shape} and draws {draws.shape} must be one "
-                         "non-empty shape")
-    if np.any(draws < 2) or np.any((probability < 0) | (probability > 1)):
-        # One draw per cell tells only the mean of p over the cells, not how it spreads.
-        raise ValueError(f"label_ceiling: draws must be >= 2 on every cell (got {int(draws.min())}) and "
-                         "probability in [0, 1]")
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"label_ceiling: confidence must be in (0, 1), got {confidence}")
-    pairs, counts = count_histogram(probability, draws)
+    pairs, counts = count_histogram(probability, draws)  # checks shapes and ranges
+    if pairs[:, 0].min() < 2:  # one draw per cell tells only the mean of p over the cells, not how it spreads
+        raise ValueError(f"label_ceiling: draws must be >= 2 on every cell, got {int(pairs[:, 0].min())}")
+    probability, draws = np.asarray(probability, np.float64).ravel(), np.asarray(draws).ravel()
     grid = np.linspace(0.0, 1.0, grid_points)
     likelihood = _binomial_pmf(pairs[:, 1, None], pairs[:, 0, None], grid[None])  # (U, G)
     weight, fit = fit_prior(likelihood, counts)

@@ -888,9 +888,13 @@ class Labeller:
         through a batch of at most `max_rollouts_per_call` slots per scene size."""
         pair, cell = np.asarray(pair, np.int32), np.asarray(cell, np.int32)
         count = _check_pairs(states, dims, masses)
-        if len(pair) != len(cell) or (len(pair) and not (0 <= pair.min() and pair.max() < count)):
-            raise ValueError(f"pair and cell must have one length and pair indices in 0..{count - 1}, got "
-                             f"{len(pair)} and {len(cell)} entries, pairs {pair.min(initial=0)}..{pair.max(initial=0)}")
+        cells = self.env_config.pallet_length * self.env_config.pallet_width
+        if len(pair) != len(cell) or (len(pair) and not (0 <= pair.min() and pair.max() < count
+                                                         and 0 <= cell.min() and cell.max() < cells)):
+            raise ValueError(f"pair and cell must have one length, pair indices in 0..{count - 1} and flat cells "
+                             f"in 0..{cells - 1} (x * W + y), got {len(pair)} and {len(cell)} entries, pairs "
+                             f"{pair.min(initial=0)}..{pair.max(initial=0)}, cells "
+                             f"{cell.min(initial=0)}..{cell.max(initial=0)}")
         # P padded to a power of two: a new number of pairs mostly reuses the compiled free-body count
         # and scene selection (the MJX rollouts hold no P at all); pair indices, and so the draws,
         # are unchanged.

@@ -93,15 +93,21 @@ def test_ceiling_handles_mixed_draw_counts():
 
 
 @pytest.mark.parametrize("probability, draws, field", [
-    (np.array([0.5, 1.0]), np.array([1, 1]), "draws"),
-    (np.array([0.5, 1.5]), np.array([16, 16]), "probability"),
-    (np.array([0.5]), np.array([16, 16]), "probability"),
+    (np.array([0.0, 1.0]), np.array([1, 1]), "draws must be >= 2 on every cell"),
+    (np.array([0.5, 1.5]), np.array([16, 16]), r"probability must be finite and in \[0, 1\], got 1.5"),
+    (np.array([0.5, np.nan]), np.array([16, 16]), r"probability must be finite and in \[0, 1\], got nan"),
+    (np.array([0.5]), np.array([16, 16]), "must be one non-empty shape"),
+    (np.array([0.5, 0.5]), np.array([16.0, 16.0]), "draws must be whole numbers"),
     (np.array([0.3, 1.0]), np.array([16, 16]), "not a fraction of its draws"),
 ])
-def test_ceiling_rejects_bad_input(probability, draws, field):
-    """Bad input is a ValueError naming what is wrong."""
-    with pytest.raises(ValueError, match=field):
-        label_noise.label_ceiling(probability, draws)
+@pytest.mark.parametrize("function", ["label_ceiling", "split_half"])
+def test_ceiling_and_split_half_reject_bad_input(probability, draws, field, function):
+    """Bad input is a ValueError naming what is wrong (split_half skipped an impossible cell but
+    counted it, before it checked)."""
+    if function == "split_half" and "on every cell" in field:
+        field = "one draw count K >= 2"
+    with pytest.raises(ValueError, match=f"{function}: .*{field}"):
+        getattr(label_noise, function)(probability, draws)
 
 
 def test_label_noise_script_measures_two_labellings_and_predicts_them(tmp_path):

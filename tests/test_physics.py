@@ -768,6 +768,11 @@ def test_a_new_number_of_pairs_reuses_the_compiled_labeller():
         labeller.rollout_cells(KEY, states, jnp.asarray([BRICK_DIMS] * 3), jnp.ones(2), pair[:1], flat[:1])
     with pytest.raises(ValueError, match="pair indices in 0..2"):
         labeller.rollout_cells(KEY, states, jnp.asarray([BRICK_DIMS] * 3), jnp.ones(3), np.array([3]), flat[:1])
+    grid_cells = labeller.env_config.pallet_length * labeller.env_config.pallet_width
+    for bad_cell in (-1, grid_cells):  # a gather would clamp it to another cell, simulated under its noise
+        with pytest.raises(ValueError, match=f"flat cells in 0..{grid_cells - 1}"):
+            labeller.rollout_cells(KEY, states, jnp.asarray([BRICK_DIMS] * 3), jnp.ones(3), pair[:1],
+                                   np.array([bad_cell]))
     with pytest.raises(ValueError, match="at least one"):
         labeller.plan(jax.tree.map(lambda leaf: leaf[:0], states), jnp.zeros((0, 3), jnp.int32))
 
@@ -808,6 +813,18 @@ def _agreement_report(simulated: int, knife: int, dp: float, confident: int, agr
         "by_source": {group: {"cells": cells, "reference_stable": 0.5, "mean_abs_dp": value, "confident_cells": 2,
                               "confident_agreement": 1.0} for group, (cells, value) in groups.items()},
     }
+
+
+def test_agreement_mask_scores_weight_the_stratified_cells():
+    """`physics_agreement.classification`: a sampled cell standing for w cells counts w times."""
+    script = load_experiment("physics_agreement")
+    predicted, truth = np.array([1, 1, 0, 0], bool), np.array([1, 0, 1, 0], bool)
+    plain = script.classification(predicted, truth)
+    assert plain["iou"] == pytest.approx(1 / 3) and plain["false_stable_rate"] == pytest.approx(1 / 2)
+    weighted = script.classification(predicted, truth, np.array([2.0, 1.0, 3.0, 4.0]))
+    assert weighted["iou"] == pytest.approx(2 / 6) and weighted["precision"] == pytest.approx(2 / 3)
+    assert weighted["recall"] == pytest.approx(2 / 5) and weighted["false_stable_rate"] == pytest.approx(1 / 5)
+    assert weighted["cells"] == 4
 
 
 def test_agreement_pool_weights_each_figure_by_its_cells(tmp_path):
