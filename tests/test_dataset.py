@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import os
 
@@ -214,6 +215,33 @@ def test_damaged_shard_is_reported_by_name(tmp_path, damage):
         Dataset(str(tmp_path)).load()
     with pytest.raises(DatasetError, match=name):  # appending onto a damaged dataset is refused too
         Dataset(str(tmp_path)).append(synthetic(1, seed=3))
+
+
+@pytest.mark.parametrize("content, message", [
+    ("garbage", "cannot be decoded"), ("no_probability", r"lacks fields \['probability'\]"),
+    ("one_sample_short", "holds 3 samples, the index says 4"),
+])
+def test_a_shard_written_wrong_under_a_matching_checksum_is_reported(tmp_path, content, message):
+    """Checksums catch damage after the write; these catch a shard that was wrong when written."""
+    store = Dataset(str(tmp_path))
+    store.append(synthetic(2, seed=1))
+    arrays = store.read_shard(store.shards[0])
+    if content == "garbage":
+        data = b"not an npz archive"
+    else:
+        if content == "no_probability":
+            del arrays["probability"]
+        else:
+            arrays = {key: value[1:] for key, value in arrays.items()}
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **arrays)
+        data = buffer.getvalue()
+    (tmp_path / store.shards[0]["file"]).write_bytes(data)
+    index = json.load(open(tmp_path / "index.json"))
+    index["shards"][0].update(sha256=hashlib.sha256(data).hexdigest(), bytes=len(data))
+    (tmp_path / "index.json").write_text(json.dumps(index))
+    with pytest.raises(DatasetError, match=f"{store.shards[0]['file']} .*{message}"):
+        Dataset(str(tmp_path)).load()
 
 
 def test_mismatched_samples_are_rejected(tmp_path):
@@ -475,6 +503,39 @@ class ConstantLabeller:
         labels = self.inner.label(key, states, dims, masses)
         probability = jnp.where(labels.simulated, 0.5, labels.probability)
         return Labels(probability, probability >= 0.5, labels.simulated, 2)
+
+
+class KeyedLabeller:
+    """Stands in for physics.Labeller in the CLI: simulated cells get a K = 2 fraction drawn from the key."""
+
+    def __init__(self, env_config, physics_config, devices=None):
+        self.inner = FlatSupportLabeller(env_config)
+
+    def label(self, key, states, dims, masses) -> Labels:
+        labels = self.inner.label(key, states, dims, masses)
+        drawn = jax.random.randint(key, labels.probability.shape, 0, 3) / 2.0
+        probability = jnp.where(labels.simulated, drawn, labels.probability)
+        return Labels(probability, probability >= 0.5, labels.simulated, 2)
+
+
+def test_relabel_command_resumes_after_a_kill_with_the_draws_it_would_have_had(collected, tmp_path, monkeypatch):
+    samples, _ = collected
+    meta = {"env": dataclasses.asdict(COLLECT_CONFIG), "physics": dataclasses.asdict(PhysicsConfig(num_draws=1))}
+    source = Dataset(str(tmp_path / "data"))
+    half = len(samples) // 2
+    for part in (samples.take(np.arange(half)), samples.take(np.arange(half, len(samples)))):
+        source.append(part, COLLECT_CONFIG, meta)
+    monkeypatch.setattr("palletjax.physics.Labeller", KeyedLabeller)
+    argv = ["relabel", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "fresh"), "--draws", "2", "--seed", "5"]
+    assert main([*argv, "--json", str(tmp_path / "whole.json")]) == 0
+    index_path = tmp_path / "fresh" / "index.json"
+    whole, uninterrupted = json.loads(index_path.read_text()), Dataset(str(tmp_path / "fresh")).load()
+    assert len(whole["shards"]) == 2 and np.any(uninterrupted.probability != samples.probability)
+    # Killed after its first shard (the index names only that one): the rerun labels the second alone.
+    index_path.write_text(json.dumps({**whole, "shards": whole["shards"][:1]}))
+    assert main([*argv, "--json", str(tmp_path / "resumed.json")]) == 0
+    assert json.load(open(tmp_path / "resumed.json"))["written"] == len(samples) - half
+    assert_samples_equal(Dataset(str(tmp_path / "fresh")).load(), uninterrupted)  # the same draws, in order
 
 
 def test_relabel_replaces_or_pools_the_stored_draws(collected):
