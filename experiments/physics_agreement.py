@@ -209,7 +209,7 @@ def intervals(pooled: dict, confidence: float = 0.95) -> dict:
     k, n = b["confident_agreeing"], b["confident_cells"]
     low = float(beta.ppf(alpha / 2, k, n - k + 1)) if k > 0 else 0.0
     high = float(beta.ppf(1 - alpha / 2, k + 1, n - k)) if k < n else 1.0
-    means = np.asarray(pooled["b_probability_per_sample"], np.float64)
+    means = np.asarray([v for v in pooled["b_probability_per_sample"] if v is not None], np.float64)
     spread = float(t.ppf(1 - alpha / 2, len(means) - 1) * means.std(ddof=1) / np.sqrt(len(means)))
     return {"confidence": confidence, "confident_agreement": [low, high],
             "mean_abs_dp_over_samples": [float(means.mean()) - spread, float(means.mean()) + spread]}
@@ -420,7 +420,9 @@ def main(argv=None) -> int:
     truth_denoised = p_ref >= 0.5
     truth_single = ref_same[:, 0]
     # MJX's draw 0 has the noise of the reference's draw 0, one of the draws the denoised truth is
-    # made of: it is scored against the other K - 1 (the fresh C draw shares none).
+    # made of: as a stand-in for a single-draw label it is scored against the other K - 1 (the fresh
+    # C draw shares none). The MJX and labeller K-draw rows share all K draws with the truth on
+    # purpose: they measure MJX against C on the same noise, not a label against fresh noise.
     truth_other_draws = ref_same[:, 1:].mean(1) >= 0.5 if args.draws > 1 else truth_denoised
     for name, predicted in (("support_rule", support[pair, x, y]), ("com_rule", com[pair, x, y]),
                             ("labeller_denoised", np.where(is_shortcut, decided[pair, x, y] >= 0.5, p_mjx >= 0.5)),

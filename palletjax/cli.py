@@ -163,12 +163,11 @@ def collect(args: argparse.Namespace) -> int:
             "episodes_per_batch": args.episodes_per_batch, "states_per_episode": args.states_per_episode,
             "physics": dataclasses.asdict(physics_config), "env": dataclasses.asdict(config),
             "device": jax.devices()[0].device_kind}
-    start, written, batches = time.perf_counter(), [0], [0]
+    start, written = time.perf_counter(), [0]
 
-    def write(batch) -> None:  # each labelled batch appended at once: a kill loses the batch in flight only
-        batches[0] += 1
-        written[0] += store.append(batch, config, {**meta, "batch": batches[0],
-                                                   "seconds": time.perf_counter() - start})
+    def write(batch: int, samples) -> None:  # each labelled batch appended at once: a kill loses only the one in flight
+        written[0] += store.append(samples, config, {**meta, "batch": batch,
+                                                     "seconds_since_start": time.perf_counter() - start})
 
     with tqdm(total=args.states, desc=f"collect {args.policy}", unit="state") as bar:
         samples = dataset.collect(

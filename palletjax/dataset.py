@@ -41,7 +41,7 @@ from flax import struct
 from palletjax import geometry
 from palletjax.env import Palletization
 from palletjax.heuristics import Planner
-from palletjax.io import TEMPORARY_PREFIX, atomic_write_bytes, atomic_write_json
+from palletjax.io import TEMPORARY_PREFIX, atomic_write_bytes, json_bytes
 from palletjax.rollout import make_visited_states
 from palletjax.types import ORIENTATIONS, EnvConfig, EnvState
 
@@ -394,7 +394,10 @@ class Dataset:
         parts = []
         for entry in self.index["shards"]:
             arrays = self.read_shard(entry)
-            parts.append(make_samples(**{name: arrays[name] for name in FIELDS}))
+            try:
+                parts.append(make_samples(**{name: arrays[name] for name in FIELDS}))
+            except ValueError as error:  # written wrong, under a matching checksum
+                raise DatasetError(f"shard {entry['file']} of {self.path} holds bad samples: {error}") from error
         if not parts:
             return None
         samples = concatenate(parts)
@@ -437,10 +440,6 @@ class Dataset:
         self.check_fits(grid, boxes, None if env_config is None else int(env_config.height_limit))
         stored_height = self.index.get("height_limit")
         height = stored_height if env_config is None else int(env_config.height_limit)
-        try:  # the index entry is encoded before the shard is written: bad meta leaves no orphan shard
-            json.dumps(meta or {})
-        except (TypeError, ValueError) as error:
-            raise ValueError(f"append meta must be JSON-serialisable: {error}") from error
         hashes = sample_hashes(samples)
         keep = first_occurrences(hashes, exclude=self.hashes())
         if not keep.any():
@@ -455,9 +454,13 @@ class Dataset:
                  "meta": meta or {}}
         index = {**self.index, "grid": grid, "max_boxes": boxes, "shards": [*self.index["shards"], entry],
                  "height_limit": height}
+        try:  # the index is encoded before the shard is written: bad meta leaves no orphan shard
+            index_bytes = json_bytes(index)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"append meta must be JSON-serialisable: {error}") from error
         os.makedirs(self.path, exist_ok=True)
         atomic_write_bytes(os.path.join(self.path, name), data)
-        atomic_write_json(self.index_path, index)
+        atomic_write_bytes(self.index_path, index_bytes)
         self.index = index
         return len(samples)
 
@@ -545,7 +548,7 @@ def collect(
     episodes_per_batch: int = 32,
     states_per_episode: int = 4,
     progress: Callable[[int], None] | None = None,
-    on_batch: Callable[[Samples], None] | None = None,
+    on_batch: Callable[[int, Samples], None] | None = None,
     stored: set[str] | frozenset[str] = frozenset(),
 ) -> Samples:
     """Run `policy` in `env`, sample visited states uniformly, and physics-label their buffered boxes.
@@ -565,8 +568,8 @@ def collect(
       source, iteration, seed: metadata stored with every sample (and keying the split).
       orientations: orientation indices 0..5 to label for each box.
       progress: called with the number of states labelled after each batch.
-      on_batch: called with each batch's new samples once labelled (say, `Dataset.append`, so a kill
-        loses at most the batch in flight).
+      on_batch: called with (batch index, that batch's new samples) once it is labelled (say, to
+        `Dataset.append` them, so a kill loses at most the batch in flight).
       stored: `sample_hashes` already stored: a batch whose samples all have one is not labelled
         again and yields nothing. The batches' keys do not depend on the labels, so rerunning a
         killed collection with the same arguments and `stored=Dataset.hashes()` redoes only the
@@ -642,7 +645,7 @@ def collect(
                 num_placed=pair_states.num_placed,
             ))  # fmt: skip
             if on_batch is not None:
-                on_batch(deduplicate(parts[-1]))
+                on_batch(batch, deduplicate(parts[-1]))
         remaining -= quota
         batch += 1
         if progress is not None:

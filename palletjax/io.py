@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import secrets
@@ -30,13 +31,23 @@ def atomic_write_bytes(path: str, data: bytes) -> None:
         if os.path.exists(temporary):
             os.remove(temporary)
         raise
-    folder = os.open(directory, os.O_RDONLY)
     try:
-        os.fsync(folder)
-    finally:
-        os.close(folder)
+        folder = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(folder)
+        finally:
+            os.close(folder)
+    except OSError as error:  # some file systems (FUSE, network mounts) cannot fsync a folder: the rename stands
+        if error.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EBADF, errno.EACCES, errno.EISDIR):
+            raise
+
+
+def json_bytes(payload: Any) -> bytes:
+    """`payload` as indented JSON with sorted keys, the form `atomic_write_json` writes (raises
+    TypeError or ValueError for what JSON cannot hold)."""
+    return (json.dumps(payload, indent=2, sort_keys=True) + "\n").encode()
 
 
 def atomic_write_json(path: str, payload: Any) -> None:
-    """JSON-encode `payload` (indented, keys sorted) and write it atomically."""
-    atomic_write_bytes(path, (json.dumps(payload, indent=2, sort_keys=True) + "\n").encode())
+    """JSON-encode `payload` (`json_bytes`) and write it atomically."""
+    atomic_write_bytes(path, json_bytes(payload))

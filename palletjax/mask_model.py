@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
+import json
 import math
 import time
 from typing import Any, Callable, NamedTuple
@@ -542,6 +543,13 @@ def epoch_order(seed: int, epoch: int, count: int, batch_size: int) -> np.ndarra
     return np.resize(order, num_batches * batch_size).reshape(num_batches, batch_size)
 
 
+def _json_value(value):
+    """JSON for numpy scalars and arrays in `extra_config`; anything else is an error naming it."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"extra_config holds {value!r}, which JSON cannot store")
+
+
 def train(
     model: MaskModel,
     train_data,
@@ -576,10 +584,12 @@ def train(
     best_params, history, step, start_epoch = params, [], 0, 0
     best_iou, best_epoch, stale = None, 0, 0  # best_iou: validation IoU, or -train loss without validation
     validation_count = len(validation_data.heightmap) if validation_data is not None else 0
+    # extra_config as the checkpoint's JSON gives it back (tuples as lists, numpy values as numbers)
+    extra = json.loads(json.dumps(extra_config or {}, default=_json_value))
     # What a resumed run must share with the saved one (epochs and patience may grow), its data's size included.
     resumable = {**{f"train.{name}": value for name, value in dataclasses.asdict(config).items()
                     if name not in ("epochs", "patience")},
-                 **{f"extra.{name}": value for name, value in (extra_config or {}).items()},
+                 **{f"extra.{name}": value for name, value in extra.items()},
                  "samples": [count, validation_count]}
 
     checkpointer = checkpoint.Checkpointer(checkpoint_dir) if checkpoint_dir else None
@@ -647,7 +657,7 @@ def train(
                 {
                     "model": model.config.to_json(),
                     "train": dataclasses.asdict(config),
-                    "extra": extra_config or {},
+                    "extra": extra,
                     "history": history,
                     "epoch": epoch + 1,
                     "best_iou": best_iou,

@@ -282,8 +282,9 @@ def test_append_stores_the_dtypes_it_hashes_and_refuses_bad_meta_before_writing(
     assert np.array_equal(dataset.sample_hashes(wider), dataset.sample_hashes(samples))
     assert store.append(wider) == 0 and len(Dataset(str(tmp_path))) == 4
     before = folder_snapshot(str(tmp_path))
-    with pytest.raises(ValueError, match="meta must be JSON-serialisable"):
-        store.append(synthetic(1, seed=9), meta={"states": np.int64(5)})
+    for meta in ({"states": np.int64(5)}, {1: "a", "b": 2}):  # the second only fails with sorted keys
+        with pytest.raises(ValueError, match="meta must be JSON-serialisable"):
+            store.append(synthetic(1, seed=9), meta=meta)
     assert folder_snapshot(str(tmp_path)) == before  # no orphan shard, no new index
     # A folder's fit is checked on its own, before any physics (collect does).
     store.check_fits(GRID, BOXES, None)
@@ -362,6 +363,25 @@ def collected():
                               source="random", iteration=2, seed=11, episodes_per_batch=4, states_per_episode=2,
                               progress=done.append)
     return samples, done
+
+
+def test_collect_killed_after_a_batch_resumes_labelling_only_the_batches_not_written(collected, tmp_path):
+    kwargs = dict(source="random", iteration=2, seed=11, episodes_per_batch=4, states_per_episode=2)  # the fixture's
+    run = lambda store, **more: dataset.collect(jax.random.PRNGKey(3), COLLECT_ENV, COLLECT_POLICY, 12,
+                                                COLLECT_LABELLER, **kwargs, **more,
+                                                on_batch=lambda b, s: store.append(s, COLLECT_CONFIG, {"batch": b}))
+    whole = Dataset(str(tmp_path / "whole"))
+    run(whole)
+    assert [entry["meta"]["batch"] for entry in whole.shards] == [0, 1]
+    assert_samples_equal(whole.load(), collected[0])  # batch by batch, the samples of one collection
+    killed = Dataset(str(tmp_path / "killed"))  # as left by a kill during the second batch
+    first = whole.read_shard(whole.shards[0])
+    killed.append(dataset.make_samples(**{name: first[name] for name in dataset.FIELDS}), COLLECT_CONFIG, {"batch": 0})
+    calls = len(COLLECT_LABELLER.calls)
+    run(killed, stored=killed.hashes())
+    assert len(COLLECT_LABELLER.calls) == calls + 1  # the first batch recognised without labelling it
+    assert [entry["meta"]["batch"] for entry in killed.shards] == [0, 1]
+    assert_samples_equal(killed.load(), whole.load())
 
 
 def test_collect_samples_live_states_with_their_buffered_boxes(collected):
