@@ -303,6 +303,46 @@ def _top(score: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
     return jnp.isfinite(best), jnp.minimum(index, score.shape[0] - 1).astype(jnp.int32)
 
 
+class SceneBoxes(NamedTuple):
+    """Which placed boxes a scene holds (indices into the placed-box arrays, B of them)."""
+
+    free_used: jax.Array  # (F-1,) bool: the free slot holds a box
+    free_pick: jax.Array  # (F-1,) int32: its index
+    static_active: jax.Array  # (S,) bool
+    static_pick: jax.Array  # (S,) int32
+    static_candidate: jax.Array  # (B,) bool: within `neighbour_gap` of the new box or a free one (before the cap)
+
+
+def scene_boxes(state: EnvState, corner: jax.Array, dims: jax.Array, env_config: EnvConfig,
+                config: PhysicsConfig) -> SceneBoxes:
+    """The free and static boxes of the scene of a new box of oriented dims (3,) at corner (3,).
+
+    Free: the highest carriers that may move (they move first when the new box pushes), at most
+    `max_free` - 1, ties by index. Static: the nearest other boxes within `neighbour_gap` of the new
+    box or any free carrier, at most `max_static`, ties by index.
+    """
+    num_boxes = env_config.num_boxes
+    valid = jnp.arange(num_boxes) < state.num_placed
+    lo = state.placed_corner.astype(jnp.float32)
+    hi = lo + state.placed_dims.astype(jnp.float32)
+
+    carried = free_candidates(state, corner, dims, env_config, config)
+    free_score = jnp.where(carried, lo[:, 2] * num_boxes + jnp.arange(num_boxes), -jnp.inf)
+    free_used, free_pick = _top(free_score, config.max_free - 1)
+    is_free = jnp.zeros((num_boxes,), bool).at[free_pick].max(free_used)
+
+    new_lo = corner.astype(jnp.float32)
+    new_hi = new_lo + dims.astype(jnp.float32)
+    gap_new = _aabb_gap(new_lo, new_hi, lo, hi)  # (B,)
+    gap_free = _aabb_gap(lo[free_pick][:, None], hi[free_pick][:, None], lo[None], hi[None])  # (F-1, B)
+    gap_free = jnp.where(free_used[:, None], gap_free, jnp.inf)
+    gap = jnp.minimum(gap_new, jnp.min(gap_free, axis=0, initial=jnp.inf))
+    static_candidate = valid & ~is_free & (gap <= config.neighbour_gap)
+    static_score = jnp.where(static_candidate, -gap - 1e-3 * jnp.arange(num_boxes) / num_boxes, -jnp.inf)
+    static_active, static_pick = _top(static_score, config.max_static)
+    return SceneBoxes(free_used, free_pick, static_active, static_pick, static_candidate)
+
+
 def local_scene(
     state: EnvState,
     corner: jax.Array,
@@ -318,32 +358,11 @@ def local_scene(
     `drop_height` above its resting height; placed boxes sit at their settled poses.
     """
     num_free, num_static = config.max_free, config.max_static
-    num_boxes = env_config.num_boxes
-    valid = jnp.arange(num_boxes) < state.num_placed
-    lo = state.placed_corner.astype(jnp.float32)
-    hi = lo + state.placed_dims.astype(jnp.float32)
-    bottom = lo[:, 2]
-
-    carried = free_candidates(state, corner, dims, env_config, config)
-    # Free: the highest carriers (they move first when the new box pushes); ties by index.
-    free_score = jnp.where(carried, bottom * num_boxes + jnp.arange(num_boxes), -jnp.inf)
-    free_used, free_pick = _top(free_score, num_free - 1)
-    is_free = jnp.zeros((num_boxes,), bool).at[free_pick].max(free_used)
-
-    new_lo = corner.astype(jnp.float32)
-    new_hi = new_lo + dims.astype(jnp.float32)
-    # Static: the nearest other boxes within the gap of the new box or any free carrier.
-    gap_new = _aabb_gap(new_lo, new_hi, lo, hi)  # (B,)
-    gap_free = _aabb_gap(lo[free_pick][:, None], hi[free_pick][:, None], lo[None], hi[None])  # (F-1, B)
-    gap_free = jnp.where(free_used[:, None], gap_free, jnp.inf)
-    gap = jnp.minimum(gap_new, jnp.min(gap_free, axis=0, initial=jnp.inf))
-    static_candidate = valid & ~is_free & (gap <= config.neighbour_gap)
-    static_score = jnp.where(static_candidate, -gap - 1e-3 * jnp.arange(num_boxes) / num_boxes, -jnp.inf)
-    static_active, static_pick = _top(static_score, num_static)
+    free_used, free_pick, static_active, static_pick, _ = scene_boxes(state, corner, dims, env_config, config)
 
     half = state.placed_dims.astype(jnp.float32) / 2.0
     new_half = dims.astype(jnp.float32) / 2.0
-    new_centre = new_lo + new_half + jnp.array([0.0, 0.0, config.drop_height])
+    new_centre = corner.astype(jnp.float32) + new_half + jnp.array([0.0, 0.0, config.drop_height])
     new_centre = new_centre + jnp.stack([noise.dx, noise.dy, jnp.zeros_like(noise.dx)])
 
     free_half = jnp.concatenate([new_half[None], half[free_pick]])

@@ -869,3 +869,15 @@ def test_agreement_pool_weights_each_figure_by_its_cells(tmp_path):
         script.main(["--pool", *paths])
     with pytest.raises(SystemExit, match="drop --seed"):
         script.main(["--pool", *paths, "--seed", "3"])
+
+
+def test_static_neighbour_count_sees_a_support_the_cap_drops():
+    """`experiments/static_neighbours.py`: a two-cube tower under a new cube, one free slot for a
+    carrier: the lower cube is a static support, kept with room for it and dropped with none."""
+    script = load_experiment("static_neighbours")
+    tower = build((CUBE, 0, 0, TOWER_MASS), (CUBE, 0, 0, TOWER_MASS))
+    corner, dims = jnp.asarray([0, 0, 12]), jnp.asarray(CUBE_DIMS)
+    for max_static, dropped in ((8, 0), (0, 1)):
+        config = PhysicsConfig(max_free=2, max_static=max_static, free_tiers=())
+        candidates, supports, drops, kept_other = (int(v) for v in script.cell_counts(tower, corner, dims, ENV, config))
+        assert (candidates, supports, drops, kept_other) == (1, 1, dropped, 0), (max_static, candidates, supports, drops)
