@@ -153,10 +153,10 @@ def _check_values(given: dict, arrays: dict, boxes: int) -> None:
     for name, dtype in FIELD_DTYPES.items():
         if dtype in ("int32", "int64") and arrays[name].size:
             value = np.asarray(given[name])
-            if not (np.issubdtype(value.dtype, np.integer) or np.issubdtype(value.dtype, np.bool_)
-                    or np.array_equal(value, np.round(value))):
+            fractional = value.ravel()[value.ravel() != np.round(value.ravel())] if value.dtype.kind == "f" else ()
+            if len(fractional) or value.dtype.kind not in "iubf":
                 raise ValueError(f"Samples.{name} must hold integers, got {value.dtype} values such as "
-                                 f"{value.reshape(-1)[np.nonzero(value.reshape(-1) != np.round(value.reshape(-1)))[0][0]]}")
+                                 f"{fractional[0] if len(fractional) else value.ravel()[0]}")
             info = np.iinfo(dtype)
             if value.min() < info.min or value.max() > info.max:
                 raise ValueError(f"Samples.{name} must lie in {info.min}..{info.max} ({dtype}), got "
@@ -608,24 +608,23 @@ def collect(
                 dims.append(oriented), masses.append(mass)
         rows = np.asarray(rows, np.int64)
         pair_states = jax.tree.map(lambda leaf: leaf[episode_index[rows], step_index[rows]], states)
-        dims = np.asarray(dims, np.int32).reshape(-1, 3)
+        dims, masses = np.asarray(dims, np.int32).reshape(-1, 3), np.asarray(masses, np.float32)
         geometric = _in_buckets(geometric_masks, pair_states.heightmap, dims)
         feasible = geometric.reshape(len(rows), -1).any(axis=1)
         if feasible.any() and stored:  # identities need no labels: a batch already written is skipped
-            candidates = {**{name: getattr(pair_states, name)[feasible] for name in
-                             ("heightmap", "num_placed", "placed_corner", "placed_dims", "placed_masses")},
-                          "box_dims": dims[feasible], "box_mass": np.asarray(masses, np.float32)[feasible]}
-            if set(sample_hashes(SimpleNamespace(**candidates)).tolist()) <= stored:
+            candidates = SimpleNamespace(box_dims=dims[feasible], box_mass=masses[feasible], **{
+                name: getattr(pair_states, name)[feasible] for name in IDENTITY_FIELDS if name not in ("box_dims", "box_mass")})
+            if set(sample_hashes(candidates).tolist()) <= stored:
                 feasible[:] = False
         if feasible.any():
             chosen = np.nonzero(feasible)[0]
             pair_states = jax.tree.map(lambda leaf: leaf[chosen], pair_states)
-            labels = labeller.label(label_key, pair_states, dims[chosen], np.asarray(masses, np.float32)[chosen])
+            labels = labeller.label(label_key, pair_states, dims[chosen], masses[chosen])
             count = len(chosen)
-            parts.append(make_samples(
+            parts.append(deduplicate(make_samples(
                 heightmap=pair_states.heightmap,
                 box_dims=dims[chosen],
-                box_mass=np.asarray(masses, np.float32)[chosen],
+                box_mass=masses[chosen],
                 probability=np.asarray(labels.probability),
                 num_draws=np.full(count, labels.num_draws),
                 geometric=geometric[chosen],
@@ -643,9 +642,9 @@ def collect(
                 placed_position=pair_states.placed_position,
                 placed_quaternion=pair_states.placed_quaternion,
                 num_placed=pair_states.num_placed,
-            ))  # fmt: skip
+            )))  # fmt: skip
             if on_batch is not None:
-                on_batch(batch, deduplicate(parts[-1]))
+                on_batch(batch, parts[-1])
         remaining -= quota
         batch += 1
         if progress is not None:

@@ -550,6 +550,12 @@ def _json_value(value):
     raise TypeError(f"extra_config holds {value!r}, which JSON cannot store")
 
 
+def _resumable(train_settings: dict, extra: dict, samples: list[int]) -> dict:
+    """The flat {"train.<field>", "extra.<key>", "samples": value} a resumed run must match."""
+    return {**{f"train.{name}": value for name, value in train_settings.items()},
+            **{f"extra.{name}": value for name, value in extra.items()}, "samples": samples}
+
+
 def train(
     model: MaskModel,
     train_data,
@@ -586,11 +592,10 @@ def train(
     validation_count = len(validation_data.heightmap) if validation_data is not None else 0
     # extra_config as the checkpoint's JSON gives it back (tuples as lists, numpy values as numbers)
     extra = json.loads(json.dumps(extra_config or {}, default=_json_value))
-    # What a resumed run must share with the saved one (epochs and patience may grow), its data's size included.
-    resumable = {**{f"train.{name}": value for name, value in dataclasses.asdict(config).items()
-                    if name not in ("epochs", "patience")},
-                 **{f"extra.{name}": value for name, value in extra.items()},
-                 "samples": [count, validation_count]}
+    # What a resumed run must share with the saved one (epochs and patience may change), its data's size included.
+    train_settings = {name: value for name, value in dataclasses.asdict(config).items()
+                      if name not in ("epochs", "patience")}
+    resumable = _resumable(train_settings, extra, [count, validation_count])
 
     checkpointer = checkpoint.Checkpointer(checkpoint_dir) if checkpoint_dir else None
     if checkpointer is not None and checkpointer.latest_step() is not None:
@@ -600,13 +605,11 @@ def train(
             raise ValueError(
                 f"checkpoint in {checkpoint_dir} is for model {saved['model']}, not {model.config.to_json()}"
             )
-        saved_resumable = {**{f"train.{name}": value for name, value in saved["train"].items()},
-                           **{f"extra.{name}": value for name, value in saved.get("extra", {}).items()},
-                           "samples": saved.get("samples", resumable["samples"])}  # older ones lack it
-        differ = {name: (saved_resumable.get(name), value) for name, value in resumable.items()
-                  if saved_resumable.get(name) != value}
-        differ.update({name: (value, None) for name, value in saved_resumable.items()
-                       if name.startswith("extra.") and name not in resumable})
+        saved_resumable = _resumable({name: saved["train"].get(name) for name in train_settings},
+                                     saved.get("extra", {}), saved.get("samples", [count, validation_count]))
+        differ = {name: (saved_resumable.get(name), resumable.get(name))
+                  for name in sorted(saved_resumable.keys() | resumable.keys())
+                  if saved_resumable.get(name) != resumable.get(name)}  # older checkpoints lack "samples"
         if differ:
             raise ValueError(f"checkpoint in {checkpoint_dir} was trained with other settings or data "
                              f"(saved, now: {differ}): resume with the same ones, or use another folder")
