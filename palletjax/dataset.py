@@ -311,6 +311,9 @@ class Dataset:
     def __init__(self, path: str):
         self.path = path
         self.index = self._read_index()
+        # shard file -> (its stat and index sha256 when verified, its sample hashes): `hashes` reads a
+        # shard again only when the file changed, so appending batch after batch stays linear
+        self._verified: dict[str, tuple[tuple, frozenset[str]]] = {}
 
     @property
     def index_path(self) -> str:
@@ -379,11 +382,31 @@ class Dataset:
             )
         return arrays
 
+    def _file_key(self, entry: dict) -> tuple | None:
+        """What identifies a shard file's verified state: the index's sha256 and the file's inode,
+        size and modification time (None if the file cannot be stat'ed: `read_shard` says why)."""
+        try:
+            info = os.stat(os.path.join(self.path, entry["file"]))
+        except OSError:
+            return None
+        return entry["sha256"], info.st_ino, info.st_size, info.st_mtime_ns
+
     def hashes(self) -> set[str]:
-        """Identity hashes of every stored sample (checksums verified)."""
+        """Identity hashes of every stored sample.
+
+        Each shard's checksum is verified the first time this object reads it, and again whenever the
+        file's inode, size or modification time has changed since: a writer that damages a shard within
+        the file system's timestamp resolution (milliseconds) of the last verification, without changing
+        its size, goes unnoticed here until the next `load`, which always verifies every shard.
+        """
         found: set[str] = set()
         for entry in self.index["shards"]:
-            found.update(self.read_shard(entry)["sample_hash"].tolist())
+            key = self._file_key(entry)
+            cached = self._verified.get(entry["file"])
+            if key is None or cached is None or cached[0] != key:
+                cached = (key, frozenset(self.read_shard(entry)["sample_hash"].tolist()))
+                self._verified[entry["file"]] = cached
+            found.update(cached[1])
         return found
 
     def load(self, split_name: str | None = None, validation_fraction: float = 0.1) -> Samples | None:
@@ -462,6 +485,7 @@ class Dataset:
         atomic_write_bytes(os.path.join(self.path, name), data)
         atomic_write_bytes(self.index_path, index_bytes)
         self.index = index
+        self._verified[name] = (self._file_key(entry), frozenset(hashes.tolist()))  # what was just written
         return len(samples)
 
 

@@ -217,6 +217,28 @@ def test_damaged_shard_is_reported_by_name(tmp_path, damage):
         Dataset(str(tmp_path)).append(synthetic(1, seed=3))
 
 
+def test_appending_reads_each_stored_shard_once_and_a_changed_shard_again(tmp_path, monkeypatch):
+    """`hashes` verifies a shard once per Dataset object, not once per append (collect appends every
+    batch), but a shard whose file changed afterwards is verified again and its damage reported."""
+    reads = []
+    read_shard = Dataset.read_shard
+    monkeypatch.setattr(Dataset, "read_shard", lambda self, entry: reads.append(entry["file"]) or read_shard(self, entry))
+    Dataset(str(tmp_path)).append(synthetic(2, seed=0))
+    store = Dataset(str(tmp_path))
+    for seed in range(1, 5):
+        store.append(synthetic(2, seed=seed))
+    assert reads == [store.shards[0]["file"]]  # the shard this object found; the ones it wrote it knows
+    assert len(store.hashes()) == len(store) == 20 and len(reads) == 1
+    path = tmp_path / store.shards[2]["file"]
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    info = path.stat()
+    path.write_bytes(bytes(data))  # same size; the clock may not have ticked since the append, so:
+    os.utime(path, ns=(info.st_atime_ns, info.st_mtime_ns + 10_000_000))
+    with pytest.raises(DatasetError, match=store.shards[2]["file"]):
+        store.append(synthetic(1, seed=9))
+
+
 @pytest.mark.parametrize("content, message", [
     ("garbage", "cannot be decoded"), ("no_probability", r"lacks fields \['probability'\]"),
     ("one_sample_short", "holds 3 samples, the index says 4"),
