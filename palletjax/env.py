@@ -152,7 +152,10 @@ class Palletization:
     def initial_state(self, key: jax.Array, params: EnvParams | None = None) -> EnvState:
         """A fresh episode's state: an empty pallet and the first N boxes in the buffer."""
         config = self.config
-        params = self.params if params is None else params
+        if params is None:
+            params = self.params
+        else:
+            params.validate()  # concrete parameters only; traced ones are the caller's to check
         boxes_key, state_key = jax.random.split(key)
         boxes = generate_boxes(boxes_key, config, params)
         num_boxes, slots = config.num_boxes, config.buffer_size
@@ -177,9 +180,12 @@ class Palletization:
         )
 
     def reset(self, key: jax.Array, params: EnvParams | None = None) -> tuple[EnvState, TimeStep]:
-        """Start an episode. key: (2,) PRNG key."""
+        """Start an episode. key: (2,) PRNG key. `done` already if the termination mask allows nothing
+        on the empty pallet (possible only with a callable mask: every box fits the empty pallet, the
+        support rule accepts the floor, and EnvConfig bounds com_margin so the com rule does too)."""
         state = self.initial_state(key, params)
         observation = self.observe(state)
+        state = state.replace(done=~self.any_placement_left(state, observation))
         return state, self._timestep(state, observation, jnp.float32(0.0), jnp.bool_(False))
 
     # -- observation ---------------------------------------------------------------------------
@@ -304,8 +310,10 @@ class AutoReset:
     """Wraps an environment so a finished episode restarts in the same call, for batched training.
 
     The returned timestep of a finishing step carries the step's reward, `done=True`, and the
-    observation of the new episode (the Jumanji / gymnax convention). Masks are computed once per
-    step: the done test uses the cheap geometric mask when the termination mask is geometric.
+    observation of the new episode (the Jumanji / gymnax convention). With the geometric termination
+    mask the masks are computed once per step (the done test uses the cheap geometric mask alone);
+    another termination mask observes the finished state too, for the done test, before the returned
+    state is observed. A restarted episode starts with `done` False (see `Palletization.reset`).
     """
 
     def __init__(self, env: Palletization):

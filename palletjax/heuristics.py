@@ -5,8 +5,9 @@ follow the PCT code (Zhao et al., ICLR 2022):
   DBL (deepest-bottom-left): minimise x + y + 100 z, z the resting height.
   HM (heightmap minimisation, Wang & Hauser): minimise x + y + 100 * sum(heightmap after placing).
   random: uniform over the masked placements.
-When the mask is empty every planner returns the best unmasked action, which the environment then
-rejects (and so ends the episode).
+When the mask is empty, DBL and HM return the best unmasked action and random draws uniformly over
+the geometric mask (over every action if that is empty too); the environment rejects a placement its
+judge does not accept, which ends the episode.
 """
 
 from __future__ import annotations
@@ -65,20 +66,27 @@ def make_planner(name: str, config: EnvConfig, mask: str = "support") -> Planner
     field = MASK_FIELDS[mask]
     cells_x, cells_y = _cell_coordinates(config)
 
+    def allowed_mask(observation: Observation) -> jax.Array:
+        chosen = getattr(observation, field)
+        if chosen is None:  # raised while tracing, before anything runs
+            raise ValueError(f"the planner's mask is {mask!r}, but the observation has no {field}: "
+                             "build the environment with with_com_mask=True")
+        return chosen
+
     def dbl(key: jax.Array, observation: Observation) -> jax.Array:
         del key
         resting, _, _ = _placement_terms(observation, config)
-        return _masked_argmin(cells_x + cells_y + 100 * resting, getattr(observation, field))
+        return _masked_argmin(cells_x + cells_y + 100 * resting, allowed_mask(observation))
 
     def hm(key: jax.Array, observation: Observation) -> jax.Array:
         del key
         _, _, after = _placement_terms(observation, config)
-        return _masked_argmin(cells_x + cells_y + 100 * after, getattr(observation, field))
+        return _masked_argmin(cells_x + cells_y + 100 * after, allowed_mask(observation))
 
     def random(key: jax.Array, observation: Observation) -> jax.Array:
         # Uniform over the mask; over the geometric mask if it is empty; over everything if both are.
         # One draw: the r-th allowed action, found by a cumulative count (not a draw per action).
-        allowed = getattr(observation, field).reshape(-1)
+        allowed = allowed_mask(observation).reshape(-1)
         fallback = observation.geometric_mask.reshape(-1)
         choice = jnp.where(jnp.any(allowed), allowed, jnp.where(jnp.any(fallback), fallback, True))
         count = jnp.cumsum(choice.astype(jnp.int32))

@@ -95,13 +95,16 @@ def states_at_fill_levels(env: Palletization, planner: Planner, key: jax.Array, 
 
 
 def first_buffer_box(key: jax.Array, states: EnvState, config: EnvConfig) -> tuple[jax.Array, jax.Array]:
-    """For batched states (P, ...): the box in buffer slot 0 of each, in a uniformly random orientation.
+    """For batched live states (P, ...): the box in the first filled buffer slot of each, in a uniformly
+    random orientation. (Slot 0 is emptied once the queue runs out while later slots still hold boxes;
+    a state with every slot empty is done, and its slot 0 box, already placed, is returned.)
 
     Returns (dims (P, 3) int32 oriented inches, masses (P,) float32 kg): the (state, box) pairs that
     the labelling benchmarks and experiments label.
     """
     rows = jnp.arange(states.buffer_index.shape[0])
-    queue_index = states.buffer_index[:, 0]
+    slot = jnp.argmax(states.buffer_valid, axis=1)  # (P,) first filled slot; 0 if none
+    queue_index = states.buffer_index[rows, slot]
     sizes = states.queue_sizes[rows, queue_index]
     orientation = jax.random.randint(key, (len(rows),), 0, 6)
     dims = oriented_dims(box_size_table(config)[sizes], orientation)

@@ -45,6 +45,12 @@ class EnvConfig:
     com_margin: float = 0.0  # inches; the CoM rule wants the centre this far inside the support hull
 
     def __post_init__(self) -> None:
+        # Lists are taken as tuples, so the config stays hashable (jit's static arguments need it).
+        if isinstance(self.box_sizes, (list, tuple)):
+            sizes = tuple(tuple(size) if isinstance(size, (list, tuple)) else size for size in self.box_sizes)
+            object.__setattr__(self, "box_sizes", sizes)
+        if isinstance(self.box_counts, list):
+            object.__setattr__(self, "box_counts", tuple(self.box_counts))
         self.validate()
 
     def validate(self) -> None:
@@ -53,9 +59,7 @@ class EnvConfig:
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"EnvConfig.{name} must be a positive integer (inches), got {value!r}")
-        if not (0.0 <= float(self.com_margin) <= 0.5 * min(self.pallet_length, self.pallet_width)):
-            raise ValueError(f"EnvConfig.com_margin must be in 0..{0.5 * min(self.pallet_length, self.pallet_width)} inches, got {self.com_margin!r}")
-        if len(self.box_sizes) == 0:
+        if not isinstance(self.box_sizes, tuple) or len(self.box_sizes) == 0:
             raise ValueError("EnvConfig.box_sizes must list at least one box size, got none")
         for index, size in enumerate(self.box_sizes):
             if len(size) != 3:
@@ -76,6 +80,9 @@ class EnvConfig:
                     f"EnvConfig.box_sizes[{index}]={size!r} fits the {self.pallet_length}x"
                     f"{self.pallet_width}x{self.height_limit} pallet in no orientation"
                 )
+        self._validate_com_margin()
+        if not isinstance(self.box_counts, tuple):
+            raise ValueError(f"EnvConfig.box_counts must be a tuple of one count per size, got {self.box_counts!r}")
         if len(self.box_counts) != len(self.box_sizes):
             raise ValueError(
                 f"EnvConfig.box_counts has {len(self.box_counts)} entries but box_sizes has "
@@ -92,6 +99,28 @@ class EnvConfig:
             raise ValueError(
                 f"EnvConfig.buffer_size must be in 1..{min(MAX_BUFFER_SIZE, self.num_boxes)} "
                 f"(at most 5 and at most the box count {self.num_boxes}), got {self.buffer_size!r}"
+            )
+
+    def _validate_com_margin(self) -> None:
+        """com_margin must leave every box a placement on the empty pallet under the CoM rule: there
+        the centre's slack is half the shorter side of the footprint, so the margin must be below half
+        the middle dimension of the box's best fitting orientation."""
+        margin = self.com_margin
+        if isinstance(margin, bool) or not isinstance(margin, (int, float, np.integer, np.floating)) or not np.isfinite(margin):
+            raise ValueError(f"EnvConfig.com_margin must be a finite number of inches >= 0, got {margin!r}")
+        limits = []
+        for size in self.box_sizes:
+            footprints = [(size[p[0]], size[p[1]]) for p in ORIENTATIONS
+                          if size[p[0]] <= self.pallet_length and size[p[1]] <= self.pallet_width
+                          and size[p[2]] <= self.height_limit]
+            limits.append(max(0.5 * min(footprint) for footprint in footprints))
+        limit = min(limits)
+        if not 0.0 <= float(margin) < limit - 1e-6:  # the rule asks for slack > margin + 1e-6
+            tightest = int(np.argmin(limits))
+            raise ValueError(
+                f"EnvConfig.com_margin must be in [0, {limit}) inches, got {margin!r}: at {limit} or more "
+                f"box_sizes[{tightest}]={self.box_sizes[tightest]!r} has no placement under the com rule, "
+                f"even on the empty pallet (its slack there is at most half its footprint's shorter side)"
             )
 
     @property
@@ -133,11 +162,16 @@ class EnvParams:
     box_mass_max: jax.Array | float = 10.0  # kg, upper end
 
     def validate(self) -> None:
-        """Raises ValueError for masses outside 0 < min <= max (eager values only)."""
-        low, high = float(self.box_mass_min), float(self.box_mass_max)
-        if not (0.0 < low <= high):
+        """Raises ValueError unless 0 < min <= max (kg), finite, elementwise for batched parameters.
+        Traced values (inside jit or vmap) cannot be checked and pass."""
+        if any(isinstance(value, jax.core.Tracer) for value in (self.box_mass_min, self.box_mass_max)):
+            return
+        low = np.asarray(self.box_mass_min, np.float64)
+        high = np.asarray(self.box_mass_max, np.float64)
+        if not np.all(np.isfinite(low) & np.isfinite(high) & (0.0 < low) & (low <= high)):
             raise ValueError(
-                f"EnvParams.box_mass_min and box_mass_max must satisfy 0 < min <= max (kg), got {low}, {high}"
+                f"EnvParams.box_mass_min and box_mass_max must satisfy 0 < min <= max (kg, finite), "
+                f"got {low.tolist()}, {high.tolist()}"
             )
 
 

@@ -31,7 +31,7 @@ from conftest import (
 from palletjax import geometry
 from palletjax.env import AutoReset, Palletization, decode_action, encode_action, validate_action
 from palletjax.heuristics import make_planner
-from palletjax.rollout import make_run_episodes
+from palletjax.rollout import first_buffer_box, make_run_episodes
 from palletjax.types import ORIENTATIONS, EnvConfig, EnvParams
 
 TINY_ENV = Palletization(TINY_CONFIG, stability=accept_all)
@@ -625,7 +625,6 @@ def test_masked_actions_stay_inside_the_pallet_and_under_the_height_limit(mask_n
         # The masks agree with the brute-force reference exactly.
         np.testing.assert_array_equal(np.asarray(observations.geometric_mask[t]), reference_geometric)
         np.testing.assert_array_equal(np.asarray(observations.support_mask[t]), reference_support)
-        assert (reference_geometric == allowed).all()
     corners, dims = _placed_boxes(state)
     assert np.all(corners >= 0) and np.all(corners + dims <= limits)
 
@@ -659,12 +658,25 @@ def test_masked_actions_stay_inside_the_pallet_and_under_the_height_limit(mask_n
         (dict(pallet_length=0), r"EnvConfig\.pallet_length must be a positive integer"),
         (dict(pallet_width=2.5), r"EnvConfig\.pallet_width must be a positive integer"),
         (dict(height_limit=-3), r"EnvConfig\.height_limit must be a positive integer"),
-        (dict(com_margin=-0.5), r"EnvConfig\.com_margin must be in 0\.\.12\.5"),
+        (dict(com_margin=-0.5), r"EnvConfig\.com_margin must be in \[0, 2\.0\) inches"),
+        # the paper's 6x4x4 (and 4x4x4): on the empty floor the centre is at most 2 in inside the hull
+        (dict(com_margin=2.0), r"EnvConfig\.com_margin must be in \[0, 2\.0\).*box_sizes\[3\]=\(6, 4, 4\)"),
+        (dict(com_margin=float("nan")), r"EnvConfig\.com_margin must be a finite number"),
+        (dict(com_margin="1"), r"EnvConfig\.com_margin must be a finite number"),
+        (dict(com_margin=None), r"EnvConfig\.com_margin must be a finite number"),
+        (dict(box_sizes="abc", box_counts=(1,)), r"EnvConfig\.box_sizes"),
+        (dict(box_counts=16), r"EnvConfig\.box_counts must be a tuple"),
     ],
 )
 def test_env_config_errors_name_the_field(overrides, field):
     with pytest.raises(ValueError, match=field):
         EnvConfig(**overrides)
+
+
+def test_env_config_takes_lists_as_tuples_and_stays_hashable():
+    config = EnvConfig(box_sizes=[[4, 4, 4], (6, 4, 4)], box_counts=[2, 3], com_margin=1.5)
+    assert config.box_sizes == ((4, 4, 4), (6, 4, 4)) and config.box_counts == (2, 3)
+    assert hash(config) == hash(EnvConfig(box_sizes=((4, 4, 4), (6, 4, 4)), box_counts=(2, 3), com_margin=1.5))
 
 
 def test_env_config_accepts_a_box_that_fits_only_when_turned():
@@ -684,6 +696,60 @@ def test_env_params_mass_range(params):
     with pytest.raises(ValueError, match=r"EnvParams\.box_mass_min and box_mass_max must satisfy 0 < min <= max"):
         Palletization(TINY_CONFIG, params=params)
     Palletization(TINY_CONFIG, params=EnvParams(box_mass_min=3.0, box_mass_max=3.0))
+    env = Palletization(TINY_CONFIG)
+    with pytest.raises(ValueError, match=r"EnvParams\.box_mass_min and box_mass_max"):  # given to reset
+        env.reset(jax.random.PRNGKey(0), params)
+    with pytest.raises(ValueError, match=r"EnvParams\.box_mass_min and box_mass_max"):
+        AutoReset(env).step(tiny_state(env=env), jnp.int32(0), params)
+
+
+def test_batched_env_params_are_checked_elementwise():
+    good = EnvParams(box_mass_min=jnp.array([1.0, 2.0]), box_mass_max=jnp.array([2.0, 2.0]))
+    good.validate()
+    bad = EnvParams(box_mass_min=jnp.array([1.0, 3.0]), box_mass_max=jnp.array([2.0, 2.0]))
+    with pytest.raises(ValueError, match=r"got \[1\.0, 3\.0\], \[2\.0, 2\.0\]"):
+        bad.validate()
+    env = Palletization(TINY_CONFIG)
+    states, _ = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2), good)  # traced: not checked
+    masses = np.asarray(states.queue_masses)
+    assert np.all(masses[1] == 2.0) and np.all((masses[0] >= 1.0) & (masses[0] <= 2.0))
+
+
+def test_reset_is_done_when_the_termination_mask_allows_nothing():
+    nothing = Palletization(TINY_CONFIG, termination_mask=lambda observation: jnp.zeros_like(observation.geometric_mask))
+    state, timestep = nothing.reset(jax.random.PRNGKey(0))
+    assert bool(state.done) and bool(timestep.done) and float(timestep.discount) == 0.0
+    state, timestep = TINY_SUPPORT_ENV.reset(jax.random.PRNGKey(0))
+    assert not bool(state.done) and not bool(timestep.done)
+
+
+# A 6 in tower under a 10x6x2 slab: 60 % of the slab's area and 2 of its corners rest on the tower,
+# which the support rule rejects; its centre is 1 in inside the tower's edge, which the com rule accepts.
+COM_CONFIG = EnvConfig(pallet_length=12, pallet_width=12, height_limit=12, box_sizes=((6, 6, 6), (10, 6, 2)),
+                       box_counts=(1, 1))
+
+
+@pytest.mark.parametrize("stability, slab_x, stable", [
+    ("com", 0, True), ("support", 0, False), ("com", 2, False), ("support", 2, False),
+])
+def test_the_com_judge_accepts_a_centre_inside_the_support_and_rejects_one_past_it(stability, slab_x, stable):
+    env = Palletization(COM_CONFIG, stability=stability, termination_mask="geometric")
+    state = with_boxes(env.initial_state(jax.random.PRNGKey(0)), (0, 1))
+    state, timestep = env.step(state, action(COM_CONFIG, 0, 0, 0, 0))  # the tower
+    assert bool(timestep.placed_ok)
+    # the masks the judges follow, for the slab now in slot 0 (orientation 0: 10 along x)
+    assert bool(timestep.observation.com_mask[0, 0, slab_x, 0]) == (slab_x == 0)
+    assert not bool(timestep.observation.support_mask[0, 0, slab_x, 0])
+    # at slab_x = 2 the slab spans x 2..11 on the tower's top (6 in), its centre at x = 7 past the edge at 6
+    after, timestep = env.step(state, action(COM_CONFIG, 0, 0, slab_x, 0))
+    assert bool(timestep.placed_ok) == stable
+    if stable:
+        expected = np.asarray(state.heightmap).copy()
+        expected[0:10, 0:6] = 8
+        np.testing.assert_array_equal(after.heightmap, expected)
+        assert float(timestep.reward) == pytest.approx((216 + 120) / 1728 - 216 / 1728)
+    else:
+        assert_failed_step(state, after, timestep)
 
 
 def test_palletization_rejects_unknown_stability_and_termination_mask():
@@ -705,3 +771,18 @@ def test_without_com_mask_observation_has_the_same_other_masks_and_no_com_mask()
         Palletization(config, stability="com", with_com_mask=False)
     with pytest.raises(ValueError, match="with_com_mask=False"):
         Palletization(config, termination_mask="com", with_com_mask=False)
+
+
+def test_first_buffer_box_skips_a_slot_the_empty_queue_left_empty():
+    """Once the queue is out, a placed slot stays empty while later slots still hold boxes."""
+    config = EnvConfig(pallet_length=8, pallet_width=8, height_limit=8, box_sizes=((2, 2, 2), (3, 3, 3)),
+                       box_counts=(1, 1), buffer_size=2)
+    env = Palletization(config, stability=accept_all)
+    state = with_boxes(env.initial_state(jax.random.PRNGKey(0)), (0, 1))
+    after, timestep = env.step(state, action(config, 0, 0, 0, 0))  # the 2 in cube from slot 0
+    assert bool(timestep.placed_ok) and not bool(after.done)
+    assert np.asarray(after.buffer_valid).tolist() == [False, True]
+    batched = jax.tree.map(lambda leaf: leaf[None], after)
+    dims, masses = first_buffer_box(jax.random.PRNGKey(1), batched, config)
+    assert np.asarray(dims).tolist() == [[3, 3, 3]]  # every orientation of the cube in slot 1
+    assert float(masses[0]) == float(after.queue_masses[1])

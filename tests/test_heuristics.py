@@ -9,7 +9,7 @@ import pytest
 
 from conftest import SMALL_CONFIG, reference_masks, with_heightmap
 from palletjax.env import Palletization, decode_action, encode_action
-from palletjax.heuristics import make_planner
+from palletjax.heuristics import PLANNER_NAMES, make_planner
 from palletjax.types import ORIENTATIONS, EnvConfig
 
 # A 6 x 6 pallet, 10 in tall, with one box size: a 2x2x2 cube (every orientation the same).
@@ -207,3 +207,12 @@ def test_make_planner_rejects_bad_names():
         make_planner("greedy", CUBE_CONFIG)
     with pytest.raises(ValueError, match=r"planner mask must be one of .*got 'physics'"):
         make_planner("dbl", CUBE_CONFIG, mask="physics")
+
+
+def test_a_com_planner_on_observations_without_the_com_mask_says_so():
+    config = EnvConfig()
+    env = Palletization(config, with_com_mask=False)
+    _, timestep = env.reset(jax.random.PRNGKey(0))
+    for name in PLANNER_NAMES:
+        with pytest.raises(ValueError, match=r"planner's mask is 'com'.*with_com_mask=True"):
+            jax.jit(make_planner(name, config, mask="com"))(jax.random.PRNGKey(1), timestep.observation)
