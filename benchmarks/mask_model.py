@@ -50,8 +50,9 @@ def time_compiled(function: Callable, args: tuple, repeats: int, chain: Callable
     start = time.perf_counter()
     lowered = jax.jit(function).lower(*args)
     lower_s = time.perf_counter() - start
+    start = time.perf_counter()
     compiled = lowered.compile()
-    compile_s = time.perf_counter() - start
+    compile_s = time.perf_counter() - start  # XLA's compilation alone, after lowering
     result = jax.block_until_ready(compiled(*args))
     args = chain(args, result) if chain else args
     run_s = []

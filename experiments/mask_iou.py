@@ -144,21 +144,26 @@ class Reference(NamedTuple):
 
 def load_samples(data: list[str], split: str, fraction: float | None, default_height: int, exclude_seen: list[str],
                  max_samples: int | None, seed: int) -> tuple[dataset.Samples, int, int]:
-    """The samples to score, their height limit and how many were dropped as seen in training."""
-    parts, heights = [], set()
+    """The samples to score, their height limit and how many were dropped as seen in training (in
+    --exclude-seen, and for the validation split in its own folder's training split)."""
+    parts, heights, excluded = [], set(), 0
     for folder in data:
         store = dataset.Dataset(folder)
         samples = store.load()
         if samples is None:
             continue
         heights.add(store.height_limit or default_height)
-        parts.append(samples if split == "all" else dataset.split(samples, split, fraction))
+        part = samples if split == "all" else dataset.split(samples, split, fraction)
+        if split == "validation":  # as train-mask does: inputs the training split holds are not held out
+            train_keys = dataset.model_input_keys(dataset.split(samples, "train", fraction))
+            part, shared = dataset.without_inputs(part, set(train_keys.tolist()))
+            excluded += shared
+        parts.append(part)
     samples = dataset.concatenate(parts) if parts else None
     if samples is None or len(samples) == 0:
         raise SystemExit(f"no {split} samples in {data}")
     if len(heights) != 1:
         raise SystemExit(f"the datasets have different height limits {sorted(heights)}")
-    excluded = 0
     if exclude_seen:
         seen = set()
         for folder in exclude_seen:
@@ -166,7 +171,8 @@ def load_samples(data: list[str], split: str, fraction: float | None, default_he
                 raise SystemExit(f"--exclude-seen {folder}: not a dataset (no {dataset.INDEX_NAME})")
             other = dataset.Dataset(folder).load()
             seen.update(dataset.model_input_keys(other) if other is not None else ())
-        samples, excluded = dataset.without_inputs(samples, seen)
+        samples, seen_count = dataset.without_inputs(samples, seen)
+        excluded += seen_count
         if len(samples) == 0:
             raise SystemExit(f"every sample of {data} is in {exclude_seen}")
     if max_samples is not None and len(samples) > max_samples:
@@ -199,7 +205,8 @@ def make_reference(samples: dataset.Samples, height_limit: int, seed: int, info:
         if len(draws) == 1 and min(draws) >= 2 else None
     return Reference(samples=samples, labels=labels, analytic=analytic_masks(samples, height_limit),
                      group_cells=group_cells, ceiling=ceiling, split_half=split_half,
-                     info={**info, "samples": len(samples), "geometric_cells": int(geometric.sum()), "num_draws": draws})
+                     info={**info, "samples": len(samples), "geometric_cells": int(geometric.sum()), "num_draws": draws,
+                           "height_limit": height_limit})
 
 
 def score(reference: Reference, run: str, symmetric: bool, threshold: float, sweep_thresholds: Sequence[float],
@@ -210,6 +217,10 @@ def score(reference: Reference, run: str, symmetric: bool, threshold: float, swe
     `loaded`: `mask_model.load_trained(run)` already done (model, params, saved metrics)."""
     model, params, _ = loaded or mask_model.load_trained(run)
     samples, labels, geometric = reference.samples, reference.labels, reference.samples.geometric
+    pallet = (*samples.grid, reference.info["height_limit"])
+    model_pallet = (model.config.pallet_length, model.config.pallet_width, model.config.height_limit)
+    if pallet != model_pallet:  # another H would normalise the heights wrongly, silently
+        raise SystemExit(f"{run}: the model is for the pallet (L, W, H) {model_pallet}, the samples are {pallet}")
     probability_learned = learned_probability(model, params, samples, symmetric=symmetric)
     masks = {**reference.analytic, "learned": (probability_learned >= threshold) & geometric}
     table = {group: {label: {mask: classification(masks[mask], labels[label], cells) for mask in MASKS}

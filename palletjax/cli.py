@@ -318,8 +318,9 @@ def train_mask(args: argparse.Namespace) -> int:
     length, width = samples.grid
     model_config = mask_model.MaskModelConfig(length, width, store.height_limit or args.height_limit,
                                               features=tuple(args.features), extra_inputs=tuple(args.extra_inputs),
-                                              # K for the extra planes: the data's longest footprint side
-                                              max_footprint=min(int(samples.box_dims[:, :2].max()), max(length, width))
+                                              # K for the extra planes: the data's longest box side, so the
+                                              # model can mask every orientation of its boxes
+                                              max_footprint=min(int(samples.box_dims.max()), max(length, width))
                                               if args.extra_inputs else None)
     train_config = mask_model.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr,
                                           patience=args.patience, positive_weight=args.positive_weight,

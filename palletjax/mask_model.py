@@ -124,6 +124,20 @@ class MaskModelConfig:
             raise ValueError(f"{field}: a footprint side of {longest} in exceeds the model's max_footprint "
                              f"{self.footprint_bound}; its extra input planes need sides in 1..{self.footprint_bound}")
 
+    def check_env(self, config: EnvConfig, field: str = "env_config") -> None:
+        """Raise unless the network fits an environment whose buffer it will mask: the same grid and H
+        (H normalises heights) and, with extra planes, a footprint bound K covering every box side (the
+        buffer mask tries all 6 orientations, so any side may become a footprint side). A host check, to
+        call once before `buffer_mask` runs inside jit, where it cannot raise."""
+        ours = (self.pallet_length, self.pallet_width, self.height_limit)
+        theirs = (config.pallet_length, config.pallet_width, config.height_limit)
+        if ours != theirs:
+            raise ValueError(f"{field}: the pallet (L, W, H) is {theirs}, the mask model's is {ours}")
+        longest = max(max(size) for size in config.box_sizes)
+        if self.extra_inputs and longest > self.footprint_bound:
+            raise ValueError(f"{field}: a box side of {longest} in exceeds the mask model's max_footprint "
+                             f"{self.footprint_bound}; its extra input planes would be computed over a cut footprint")
+
     def to_json(self) -> dict:
         return {**dataclasses.asdict(self), "features": list(self.features), "extra_inputs": list(self.extra_inputs)}
 
@@ -173,8 +187,16 @@ class MaskModel:
         self.network = UNet(config.features)
 
     def inputs(self, heightmaps: jax.Array, boxes: jax.Array) -> jax.Array:
-        """(B, L, W) int heights, (B, 3) oriented dims -> (B, L', W', C) float32 normalised planes."""
+        """(B, L, W) int heights, (B, 3) oriented dims -> (B, L', W', C) float32 normalised planes.
+
+        Shapes are checked (when traced too): another grid would be cropped or padded silently.
+        """
         config = self.config
+        grid = (config.pallet_length, config.pallet_width)
+        if heightmaps.ndim != 3 or tuple(heightmaps.shape[1:]) != grid:
+            raise ValueError(f"heightmaps must be (B, {grid[0]}, {grid[1]}) for this model, got {tuple(heightmaps.shape)}")
+        if boxes.shape != (heightmaps.shape[0], 3):
+            raise ValueError(f"boxes must be ({heightmaps.shape[0]}, 3) oriented dims, got {tuple(boxes.shape)}")
         scale = jnp.array([config.pallet_length, config.pallet_width, config.height_limit], jnp.float32)
         height = heightmaps.astype(jnp.float32) / config.height_limit
         pad = ((0, 0), (0, config.padded_shape[0] - config.pallet_length), (0, config.padded_shape[1] - config.pallet_width))
@@ -222,7 +244,8 @@ class MaskModel:
         return self.predict(params, heightmaps, oriented).reshape(observation.geometric_mask.shape)
 
     def buffer_mask(self, params, observation: Observation, threshold: float | jax.Array = 0.5) -> jax.Array:
-        """(N, 6, L, W) bool: predicted stable (probability >= threshold) and geometrically feasible."""
+        """(N, 6, L, W) bool: predicted stable (probability >= threshold) and geometrically feasible.
+        Check the environment once on the host first: `model.config.check_env(env.config)`."""
         return (self.buffer_probability(params, observation) >= threshold) & observation.geometric_mask
 
 
@@ -271,12 +294,15 @@ class MetricCounts(NamedTuple):
     bin_target: jax.Array  # (10,) sum of target probability per bin
 
 
-def metric_counts(probability: jax.Array, target: jax.Array, mask: jax.Array, threshold: float = 0.5) -> MetricCounts:
-    """Counts over `mask` cells: predicted probability and target probability, any matching shapes."""
+def metric_counts(probability: jax.Array, target: jax.Array, mask: jax.Array, threshold: float = 0.5,
+                  label_threshold: float = 0.5) -> MetricCounts:
+    """Counts over `mask` cells: predicted probability and target probability, any matching shapes.
+    A cell is predicted stable at probability >= threshold, and is stable at target >= label_threshold
+    (the denoised label); moving the prediction's threshold leaves the labels as they are."""
     mask = mask.astype(bool)
     weight = mask.astype(jnp.float32)
     predicted = probability >= threshold
-    truth = target >= threshold
+    truth = target >= label_threshold
 
     def count(condition):
         return jnp.sum(jnp.where(condition & mask, 1.0, 0.0))
@@ -354,9 +380,9 @@ class TrainConfig:
     augment: bool = False
 
     def __post_init__(self) -> None:
-        for name, low in (("epochs", 1), ("batch_size", 1), ("patience", 1)):
+        for name, low in (("epochs", 1), ("batch_size", 1), ("patience", 1), ("seed", 0)):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < low:
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise ValueError(f"TrainConfig.{name} must be an integer >= {low}, got {value!r}")
         if not self.learning_rate > 0:
             raise ValueError(f"TrainConfig.learning_rate must be > 0, got {self.learning_rate!r}")
@@ -599,13 +625,15 @@ def train(
 
     checkpointer = checkpoint.Checkpointer(checkpoint_dir) if checkpoint_dir else None
     if checkpointer is not None and checkpointer.latest_step() is not None:
-        template = {"params": params, "opt_state": opt_state, "best_params": params, "step": 0}
-        state, saved = checkpointer.restore(template)
+        # The saved configs first: another network's arrays would fail orbax's shape check unexplained.
+        saved = checkpointer.restore_config()
         if MaskModelConfig.from_json(saved["model"]) != model.config:  # payloads of older versions lack new fields
             raise ValueError(
                 f"checkpoint in {checkpoint_dir} is for model {saved['model']}, not {model.config.to_json()}"
             )
-        saved_resumable = _resumable({name: saved["train"].get(name) for name in train_settings},
+        # A field older checkpoints lack had its default then (augment False, positive_weight 1.0).
+        defaults = dataclasses.asdict(TrainConfig())
+        saved_resumable = _resumable({name: saved["train"].get(name, defaults[name]) for name in train_settings},
                                      saved.get("extra", {}), saved.get("samples", [count, validation_count]))
         differ = {name: (saved_resumable.get(name), resumable.get(name))
                   for name in sorted(saved_resumable.keys() | resumable.keys())
@@ -613,6 +641,8 @@ def train(
         if differ:
             raise ValueError(f"checkpoint in {checkpoint_dir} was trained with other settings or data "
                              f"(saved, now: {differ}): resume with the same ones, or use another folder")
+        template = {"params": params, "opt_state": opt_state, "best_params": params, "step": 0}
+        state, saved = checkpointer.restore(template)
         params, opt_state, best_params = state["params"], state["opt_state"], state["best_params"]
         step = int(state["step"])
         history, best_iou = saved["history"], saved["best_iou"]

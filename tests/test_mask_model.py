@@ -73,8 +73,18 @@ def test_shapes_on_the_paper_grid_and_the_buffer_mask():
     assert model.inputs(heightmaps, boxes).shape == (3, 8, 8, 4)
     logits = model.logits(params, heightmaps, boxes)
     assert logits.shape == (3, 8, 7) and logits.dtype == jnp.float32
-    probability = model.predict(params, heightmaps, boxes)
-    assert np.all((probability >= 0) & (probability <= 1))
+    # Another grid would be cropped or padded silently: refused, eagerly and while tracing.
+    with pytest.raises(ValueError, match=r"heightmaps must be \(B, 8, 7\) for this model, got \(3, 10, 10\)"):
+        model.predict(params, jnp.zeros((3, 10, 10), jnp.int32), boxes)
+    with pytest.raises(ValueError, match=r"boxes must be \(3, 3\)"):
+        jax.jit(model.predict)(params, heightmaps, boxes[:2])
+    # The environment check: the same pallet, and every box side within the extra planes' bound.
+    config.check_env(BUFFER_CONFIG)
+    with pytest.raises(ValueError, match=r"env_config: the pallet \(L, W, H\) is \(8, 7, 10\)"):
+        config.check_env(dataclasses.replace(BUFFER_CONFIG, height_limit=10))
+    narrow = MaskModelConfig(8, 7, 9, features=(8, 16), extra_inputs=("support",), max_footprint=2)
+    with pytest.raises(ValueError, match=r"a box side of 3 in exceeds the mask model's max_footprint 2"):
+        narrow.check_env(BUFFER_CONFIG)
 
     env = Palletization(BUFFER_CONFIG)
     _, timestep = jax.jit(env.reset)(jax.random.PRNGKey(1))
@@ -261,6 +271,10 @@ def test_metrics_hand_computed():
         counts(predicted[4:], target[4:], mask[4:]),
     )
     assert mask_model.finalize_metrics(halves)["ece"] == pytest.approx(metrics["ece"])
+    # A stricter prediction threshold moves predictions only: the labels stay at target >= 0.5.
+    strict = mask_model.finalize_metrics(counts(predicted, target, mask, 0.7))
+    assert strict["cells"] == 6 and strict["stable_fraction"] == pytest.approx(3 / 6)  # 1.0, 0.5, 1.0
+    assert strict["iou"] == pytest.approx(1 / 4) and strict["false_stable_rate"] == pytest.approx(1 / 3)
     # A perfectly calibrated, perfectly separated prediction.
     perfect = mask_model.finalize_metrics(counts(target, target, mask))
     assert perfect["iou"] == 1.0 and perfect["false_stable_rate"] == 0.0 and perfect["ece"] == pytest.approx(0.0)
@@ -269,16 +283,28 @@ def test_metrics_hand_computed():
 # -- training ------------------------------------------------------------------------------------
 
 
-def test_overfits_hand_built_scenes_to_iou_one():
+def test_overfits_hand_built_scenes_to_iou_one_and_stops_early_on_the_best_epoch(tmp_path):
     scenes = hand_built_scenes(8)
     assert 0.2 < scenes.probability[scenes.geometric].mean() < 0.9  # both classes present
     model = MaskModel(TINY_MODEL)
     config = TrainConfig(epochs=150, batch_size=8, learning_rate=1e-2, patience=25)
-    result = mask_model.train(model, scenes, scenes, config, progress=False, log=None)
+    run = str(tmp_path / "run")
+    result = mask_model.train(model, scenes, scenes, config, checkpoint_dir=run, progress=False, log=None)
     final = mask_model.evaluate(model, result.params, scenes)
     assert final["iou"] == 1.0 and final["false_stable_rate"] == 0.0, result.history[-1]
     assert result.history[0]["validation/iou"] < 1.0
     assert result.step == len(result.history)  # one batch an epoch
+    # IoU 1.0 cannot be beaten: training stops `patience` epochs after the first epoch that reached it
+    # and returns that epoch's parameters, not the last epoch's (the checkpoint holds both).
+    ious = [record["validation/iou"] for record in result.history]
+    best = ious.index(1.0) + 1
+    assert result.stopped_early and result.best_epoch == best and len(ious) == best + config.patience < config.epochs
+    template = {"params": result.params, "opt_state": optax.adam(1e-2).init(result.params),
+                "best_params": result.params, "step": 0}
+    state, saved = checkpoint.restore(run, template)
+    assert saved["best_epoch"] == best
+    assert_trees_equal(state["best_params"], result.params)
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state["params"]), jax.tree.leaves(result.params)))
 
 
 def test_checkpoint_round_trip(tmp_path):
@@ -349,6 +375,23 @@ def test_training_resumes_from_the_last_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="extra.data"):
         mask_model.train(model, train, validation, config, checkpoint_dir=run, progress=False, log=None,
                          extra_config={"data": "/elsewhere"})
+    # Another network (its arrays of other shapes) is refused by name, before orbax reads any array.
+    wider = MaskModel(dataclasses.replace(TINY_MODEL, extra_inputs=("support",), max_footprint=3))
+    with pytest.raises(ValueError, match=r"is for model .*not .*'extra_inputs': \['support'\]"):
+        mask_model.train(wider, train, validation, config, checkpoint_dir=run, progress=False, log=None)
+    # A checkpoint from before `augment` and `positive_weight` existed resumes as the defaults it had.
+    with checkpoint.Checkpointer(run) as checkpointer:
+        saved = checkpointer.restore_config()
+    assert saved["train"]["augment"] is False
+    older = {**saved, "train": {k: v for k, v in saved["train"].items() if k not in ("augment", "positive_weight")}}
+    old_run = str(tmp_path / "old")
+    template = {"params": resumed.params, "opt_state": optax.adam(3e-3).init(resumed.params),
+                "best_params": resumed.params, "step": 0}
+    state, _ = checkpoint.restore(run, template)
+    checkpoint.save(old_run, 6, state, older)
+    longer = mask_model.train(model, train, validation, dataclasses.replace(config, epochs=4), checkpoint_dir=old_run,
+                              progress=False, log=None)
+    assert longer.step == 8 and len(longer.history) == 4
 
 
 def test_without_validation_data_the_best_epoch_goes_by_training_loss_even_above_one():
@@ -361,6 +404,19 @@ def test_without_validation_data_the_best_epoch_goes_by_training_loss_even_above
     assert result.best_epoch == 1 and not result.stopped_early
     initial = model.init(jax.random.PRNGKey(config.seed))
     assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(result.params), jax.tree.leaves(initial)))
+
+
+def test_make_batch_with_symmetries_applies_mirror_samples():
+    scenes = hand_built_scenes(8, seed=5)
+    indices = np.arange(8)
+    batch = mask_model.make_batch(scenes, indices, symmetries=np.random.default_rng(7))
+    flip = np.random.default_rng(7).random((8, 3)) < 0.5  # the draws make_batch takes (square pallet)
+    assert flip.any(axis=1).sum() >= 4  # most samples moved
+    expected = mask_model.mirror_samples(scenes.heightmap, scenes.box_dims, scenes.probability, scenes.geometric, flip)
+    for got, want in zip(batch, expected):
+        np.testing.assert_array_equal(np.asarray(got), want)
+    plain = mask_model.make_batch(scenes, indices)
+    np.testing.assert_array_equal(np.asarray(plain.heightmap), scenes.heightmap)
 
 
 def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
@@ -414,6 +470,22 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert set(table) == {"denoised", "single_draw"} and set(table["denoised"]) == {"support", "com", "learned"}
     # The labels are the support rule itself: the support mask scores exactly 1 against them.
     assert table["denoised"]["support"]["iou"] == 1.0 and table["denoised"]["support"]["false_stable_rate"] == 0.0
+
+    # Samples of another pallet height would be normalised wrongly: refused, naming both pallets.
+    taller = str(tmp_path / "taller")
+    dataset.Dataset(taller).append(scenes, dataclasses.replace(SCENE_CONFIG, height_limit=9))
+    with pytest.raises(SystemExit, match=r"model is for the pallet \(L, W, H\) \(8, 8, 8\), the samples are \(8, 8, 9\)"):
+        mask_iou.main(["--data", taller, "--run", run, "--split", "all", "--out", str(tmp_path / "taller.json")])
+    # The validation split is scored as train-mask validates: without inputs its training split holds.
+    held = dataset.is_validation(scenes, 0.3)
+    assert held.any() and (~held).any()
+    # a training input (heightmap and box) in a validation episode, a heavier box: another sample
+    copy = scenes.take(np.nonzero(~held)[0][:1])
+    copy = copy.replace(episode=scenes.episode[np.nonzero(held)[0][:1]], box_mass=copy.box_mass + 1.0)
+    shared = str(tmp_path / "shared")
+    dataset.Dataset(shared).append(dataset.concatenate([scenes, copy]), SCENE_CONFIG)
+    samples, height, excluded = mask_iou.load_samples([shared], "validation", 0.3, 8, [], None, 0)
+    assert excluded == 1 and len(samples) == held.sum() and height == 8
 
 
 def test_mask_pipeline_trains_and_scores_data_labelled_elsewhere(tmp_path):
