@@ -324,6 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not all(0.0 < value < 1.0 for value in [args.threshold, *args.sweep]):
         raise SystemExit(f"--threshold and --sweep must lie in (0, 1), got {args.threshold} and {args.sweep}")
+    if args.max_samples is not None and args.max_samples < 1 or args.picture_samples < 1:
+        raise SystemExit(f"--max-samples and --picture-samples must be >= 1, got {args.max_samples} and "
+                         f"{args.picture_samples}")
     if len(args.out) != len(args.run) or len(args.picture) not in (0, len(args.run)):
         raise SystemExit(f"--out needs one path per --run ({len(args.run)}), got {len(args.out)}; "
                          f"--picture none or one per run, got {len(args.picture)}")

@@ -69,9 +69,9 @@ class MaskModelConfig:
             value = getattr(self, name)
             if name == "max_footprint" and value is None:
                 continue
-            if not isinstance(value, int) or value < 1:
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"MaskModelConfig.{name} must be a positive integer, got {value!r}")
-        if len(self.features) < 1 or any(not isinstance(f, int) or f < 1 for f in self.features):
+        if len(self.features) < 1 or any(not isinstance(f, int) or isinstance(f, bool) or f < 1 for f in self.features):
             raise ValueError(f"MaskModelConfig.features must be positive integers, got {self.features!r}")
         unknown = [name for name in self.extra_inputs if name not in EXTRA_INPUTS]
         if unknown or len(set(self.extra_inputs)) != len(self.extra_inputs):

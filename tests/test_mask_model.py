@@ -130,6 +130,10 @@ def test_extra_input_planes_on_a_hand_built_scene():
         MaskModelConfig(extra_inputs=("height",))
     with pytest.raises(ValueError, match="max_footprint must be in 1..25"):
         MaskModelConfig(max_footprint=30)
+    with pytest.raises(ValueError, match="MaskModelConfig.height_limit must be a positive integer, got True"):
+        MaskModelConfig(height_limit=True)
+    with pytest.raises(ValueError, match="TrainConfig.seed must be an integer >= 0, got -1"):
+        TrainConfig(seed=-1)
     assert MaskModelConfig.for_env(BUFFER_CONFIG).max_footprint == 3
     # A box's height counts (it may be turned onto its side), but never beyond the pallet's longer side.
     tall = EnvConfig(pallet_length=10, pallet_width=10, height_limit=25, box_sizes=((4, 4, 20),), box_counts=(1,))
@@ -463,7 +467,8 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert reports[out]["calibration"] != reports[str(tmp_path / "mask_iou_symmetries.json")]["calibration"]
     for bad, message in ((["--out", out], "--out needs one path per --run"),
                          (["--out", out, out_extra, "--symmetries", "--views", "plain"], "--symmetries is"),
-                         (["--out", out, out], "must be distinct")):
+                         (["--out", out, out], "must be distinct"),
+                         (["--out", out, out_extra, "--max-samples", "0"], "--max-samples and --picture-samples")):
         with pytest.raises(SystemExit, match=message):
             mask_iou.main(["--data", data, "--run", run, extra_run, "--split", "all", *bad])
     table = reports[out]["table"]["all"]
