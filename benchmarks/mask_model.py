@@ -52,7 +52,7 @@ def time_compiled(function: Callable, args: tuple, repeats: int, chain: Callable
     lower_s = time.perf_counter() - start
     start = time.perf_counter()
     compiled = lowered.compile()
-    compile_s = time.perf_counter() - start  # XLA's compilation alone, after lowering
+    xla_compile_s = time.perf_counter() - start  # XLA's compilation alone, after lowering
     result = jax.block_until_ready(compiled(*args))
     args = chain(args, result) if chain else args
     run_s = []
@@ -61,7 +61,7 @@ def time_compiled(function: Callable, args: tuple, repeats: int, chain: Callable
         result = jax.block_until_ready(compiled(*args))
         run_s.append(time.perf_counter() - start)
         args = chain(args, result) if chain else args
-    return {"lower_s": lower_s, "compile_s": compile_s, "run_s": run_s, "median_s": statistics.median(run_s)}
+    return {"lower_s": lower_s, "xla_compile_s": xla_compile_s, "run_s": run_s, "median_s": statistics.median(run_s)}
 
 
 def random_inputs(key: jax.Array, batch: int, config: EnvConfig) -> tuple[jax.Array, jax.Array]:
@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         timing.update(batch=batch, masks_per_s=batch / timing["median_s"])
         report["inference"].append(timing)
         print(f"  inference  B={batch:6d}  {timing['masks_per_s']:12.0f} masks/s  "
-              f"(compile {timing['compile_s']:.1f} s)", flush=True)
+              f"(lower {timing['lower_s']:.1f} s, compile {timing['xla_compile_s']:.1f} s)", flush=True)
 
     env = Palletization(config)
     for batch in args.env_batch_sizes:

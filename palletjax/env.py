@@ -313,7 +313,8 @@ class AutoReset:
     observation of the new episode (the Jumanji / gymnax convention). With the geometric termination
     mask the masks are computed once per step (the done test uses the cheap geometric mask alone);
     another termination mask observes the finished state too, for the done test, before the returned
-    state is observed. A restarted episode starts with `done` False (see `Palletization.reset`).
+    state is observed. A restarted episode is `done` at once where `reset`'s would be (a callable
+    termination mask that allows nothing on the empty pallet).
     """
 
     def __init__(self, env: Palletization):
@@ -333,6 +334,8 @@ class AutoReset:
         finished = next_state.replace(done=done)
         reset_key, key = jax.random.split(next_state.key)
         fresh = env.initial_state(reset_key, params)
+        if callable(env.termination_mask):  # as `reset`: the named masks always allow the empty pallet
+            fresh = fresh.replace(done=~env.any_placement_left(fresh))
         next_state = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, finished.replace(key=key))
         # The finished episode's reward, done and utilisation, with the next episode's observation.
         return next_state, env._timestep(finished, env.observe(next_state), reward, placed_ok)

@@ -45,7 +45,10 @@ class EnvConfig:
     com_margin: float = 0.0  # inches; the CoM rule wants the centre this far inside the support hull
 
     def __post_init__(self) -> None:
-        # Lists are taken as tuples, so the config stays hashable (jit's static arguments need it).
+        # Lists and arrays are taken as tuples, so the config stays hashable (jit's static arguments need it).
+        for name in ("box_sizes", "box_counts"):
+            if isinstance(getattr(self, name), np.ndarray):
+                object.__setattr__(self, name, getattr(self, name).tolist())
         if isinstance(self.box_sizes, (list, tuple)):
             sizes = tuple(tuple(size) if isinstance(size, (list, tuple)) else size for size in self.box_sizes)
             object.__setattr__(self, "box_sizes", sizes)

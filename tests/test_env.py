@@ -677,6 +677,8 @@ def test_env_config_takes_lists_as_tuples_and_stays_hashable():
     config = EnvConfig(box_sizes=[[4, 4, 4], (6, 4, 4)], box_counts=[2, 3], com_margin=1.5)
     assert config.box_sizes == ((4, 4, 4), (6, 4, 4)) and config.box_counts == (2, 3)
     assert hash(config) == hash(EnvConfig(box_sizes=((4, 4, 4), (6, 4, 4)), box_counts=(2, 3), com_margin=1.5))
+    arrays = EnvConfig(box_sizes=np.array([[4, 4, 4], [6, 4, 4]]), box_counts=np.array([2, 3]), com_margin=1.5)
+    assert arrays == config and isinstance(arrays.box_sizes[0][0], int)
 
 
 def test_env_config_accepts_a_box_that_fits_only_when_turned():
@@ -719,6 +721,9 @@ def test_reset_is_done_when_the_termination_mask_allows_nothing():
     nothing = Palletization(TINY_CONFIG, termination_mask=lambda observation: jnp.zeros_like(observation.geometric_mask))
     state, timestep = nothing.reset(jax.random.PRNGKey(0))
     assert bool(state.done) and bool(timestep.done) and float(timestep.discount) == 0.0
+    # A restarted episode too: the step that ends one episode starts the next already done.
+    state, timestep = AutoReset(nothing).step(tiny_state(env=nothing), action(TINY_CONFIG, 0, 0, 0, 0))
+    assert bool(timestep.done) and bool(state.done) and int(state.num_placed) == 0
     state, timestep = TINY_SUPPORT_ENV.reset(jax.random.PRNGKey(0))
     assert not bool(state.done) and not bool(timestep.done)
 

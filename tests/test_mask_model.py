@@ -138,6 +138,7 @@ def test_extra_input_planes_on_a_hand_built_scene():
     # A box's height counts (it may be turned onto its side), but never beyond the pallet's longer side.
     tall = EnvConfig(pallet_length=10, pallet_width=10, height_limit=25, box_sizes=((4, 4, 20),), box_counts=(1,))
     assert MaskModelConfig.for_env(tall).max_footprint == 10
+    MaskModelConfig.for_env(tall, features=(8, 16), extra_inputs=("support",)).check_env(tall)  # 20 up only
     assert MaskModelConfig(extra_inputs=["support"], features=[8, 16]).extra_inputs == ("support",)  # lists as tuples
     # A footprint longer than K would be truncated in the planes: refused on the host.
     config.check_boxes(np.array([[4, 2, 1], [2, 4, 9]]))
