@@ -153,11 +153,11 @@ def load_samples(data: list[str], split: str, fraction: float | None, default_he
         if samples is None:
             continue
         heights.add(store.height_limit or default_height)
-        part = samples if split == "all" else dataset.split(samples, split, fraction)
         if split == "validation":  # as train-mask does: inputs the training split holds are not held out
-            train_keys = dataset.model_input_keys(dataset.split(samples, "train", fraction))
-            part, shared = dataset.without_inputs(part, set(train_keys.tolist()))
+            part, shared = dataset.held_out_validation(samples, fraction)
             excluded += shared
+        else:
+            part = samples if split == "all" else dataset.split(samples, split, fraction)
         parts.append(part)
     samples = dataset.concatenate(parts) if parts else None
     if samples is None or len(samples) == 0:

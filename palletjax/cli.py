@@ -310,11 +310,8 @@ def train_mask(args: argparse.Namespace) -> int:
     if samples is None:
         raise ValueError(f"--data {args.data} holds no samples")
     train_samples = dataset.split(samples, "train", args.validation_fraction)
-    validation_samples = dataset.split(samples, "validation", args.validation_fraction)
-    # The split is by episode, but one input (say, the empty pallet) can open episodes on both sides:
-    # validation keeps only inputs the training split lacks, so early stopping is not flattered.
-    validation_samples, shared = dataset.without_inputs(
-        validation_samples, set(dataset.model_input_keys(train_samples).tolist()))
+    # validation keeps only inputs the training split lacks, so early stopping is not flattered
+    validation_samples, shared = dataset.held_out_validation(samples, args.validation_fraction)
     length, width = samples.grid
     model_config = mask_model.MaskModelConfig(length, width, store.height_limit or args.height_limit,
                                               features=tuple(args.features), extra_inputs=tuple(args.extra_inputs),

@@ -220,6 +220,16 @@ def without_inputs(samples: Samples, seen: set) -> tuple[Samples, int]:
     return samples.take(np.nonzero(keep)[0]), int((~keep).sum())
 
 
+def held_out_validation(samples: Samples, validation_fraction: float = 0.1) -> tuple[Samples, int]:
+    """(the validation split without the inputs its training split also holds, how many were dropped).
+
+    The split is by episode, but one input (say, the empty pallet) can open episodes on both sides:
+    `train-mask` validates, and `mask_iou.py --split validation` scores, only inputs training lacks.
+    """
+    train_keys = model_input_keys(split(samples, "train", validation_fraction))
+    return without_inputs(split(samples, "validation", validation_fraction), set(train_keys.tolist()))
+
+
 def first_occurrences(hashes: np.ndarray, exclude: Iterable[str] = ()) -> np.ndarray:
     """(M,) bool: the first sample of each hash, and none whose hash is in `exclude`."""
     seen = set(exclude)

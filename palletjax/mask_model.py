@@ -134,7 +134,7 @@ class MaskModelConfig:
         if ours != theirs:
             raise ValueError(f"{field}: the pallet (L, W, H) is {theirs}, the mask model's is {ours}")
         # a side longer than the pallet's longer side is never a footprint side (`for_env` bounds K so too)
-        longest = min(max(max(size) for size in config.box_sizes), max(config.pallet_length, config.pallet_width))
+        longest = min(config.max_footprint, max(config.pallet_length, config.pallet_width))
         if self.extra_inputs and longest > self.footprint_bound:
             raise ValueError(f"{field}: a box side of {longest} in exceeds the mask model's max_footprint "
                              f"{self.footprint_bound}; its extra input planes would be computed over a cut footprint")

@@ -72,13 +72,7 @@ class EnvConfig:
                     raise ValueError(
                         f"EnvConfig.box_sizes[{index}] dims must be positive integers (inches), got {size!r}"
                     )
-            fits = any(
-                size[p[0]] <= self.pallet_length
-                and size[p[1]] <= self.pallet_width
-                and size[p[2]] <= self.height_limit
-                for p in ORIENTATIONS
-            )
-            if not fits:
+            if not self._fitting_dims(size):
                 raise ValueError(
                     f"EnvConfig.box_sizes[{index}]={size!r} fits the {self.pallet_length}x"
                     f"{self.pallet_width}x{self.height_limit} pallet in no orientation"
@@ -104,6 +98,12 @@ class EnvConfig:
                 f"(at most 5 and at most the box count {self.num_boxes}), got {self.buffer_size!r}"
             )
 
+    def _fitting_dims(self, size: tuple[int, int, int]) -> list[tuple[int, int, int]]:
+        """The box's oriented (l, w, h) in every orientation that fits the empty pallet."""
+        oriented = [(size[p[0]], size[p[1]], size[p[2]]) for p in ORIENTATIONS]
+        return [dims for dims in oriented if dims[0] <= self.pallet_length and dims[1] <= self.pallet_width
+                and dims[2] <= self.height_limit]
+
     def _validate_com_margin(self) -> None:
         """com_margin must leave every box a placement on the empty pallet under the CoM rule: there
         the centre's slack is half the shorter side of the footprint, so the margin must be below half
@@ -111,12 +111,8 @@ class EnvConfig:
         margin = self.com_margin
         if isinstance(margin, bool) or not isinstance(margin, (int, float, np.integer, np.floating)) or not np.isfinite(margin):
             raise ValueError(f"EnvConfig.com_margin must be a finite number of inches >= 0, got {margin!r}")
-        limits = []
-        for size in self.box_sizes:
-            footprints = [(size[p[0]], size[p[1]]) for p in ORIENTATIONS
-                          if size[p[0]] <= self.pallet_length and size[p[1]] <= self.pallet_width
-                          and size[p[2]] <= self.height_limit]
-            limits.append(max(0.5 * min(footprint) for footprint in footprints))
+        limits = [max(0.5 * min(length, width) for length, width, _ in self._fitting_dims(size))
+                  for size in self.box_sizes]
         limit = min(limits)
         if not 0.0 <= float(margin) < limit - 1e-6:  # the rule asks for slack > margin + 1e-6
             tightest = int(np.argmin(limits))
