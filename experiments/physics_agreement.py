@@ -20,6 +20,8 @@ uses fresh draws (the noise floor). Reported:
     python experiments/physics_agreement.py --out experiments/results/physics_agreement.json
     python experiments/physics_agreement.py --variant free4:max_free=4,free_tiers=1+2 --variant nocap:contacts_per_free_body=0
     python experiments/physics_agreement.py --pool a.json b.json --out pooled.json   # samples of other seeds
+    python experiments/physics_agreement.py --seed 7 --episodes 8 --cells 5 --only dbl@30 --variant whole:early_exit=false
+        # one group of a sample again (the same cells), under variants, each cell's probabilities in the report
 
 `--pool` adds up reports of disjoint samples (other seeds) into one: (a), (b), (c), the shortcut
 cells and the groups by planner and fill level, each weighted by its cells (the per-draw figures by
@@ -140,6 +142,9 @@ def pool_reports(reports: list[dict], names: list[str]) -> dict:
         if report["draws"] != reports[0]["draws"] or report["env_config"] != reports[0]["env_config"]:
             raise ValueError(f"--pool {name}: K = {report['draws']} draws and its env config must be those of "
                              f"{names[0]} (K = {reports[0]['draws']})")
+    for name, report in zip(names, reports):
+        if report.get("args", {}).get("only"):
+            raise ValueError(f"--pool {name}: a report of some groups only (--only) is part of a sample, not one")
     sample_args = ("seed", "episodes", "fill_levels", "buffer", "cells", "shortcut_cells")
     for i, j in ((i, j) for i in range(len(reports)) for j in range(i)):
         a, b = reports[i], reports[j]
@@ -265,6 +270,9 @@ def main(argv=None) -> int:
     parser.add_argument("--variant", action="append", default=[], metavar="NAME:FIELD=VALUE,...",
                         help="an extra MJX configuration scored against the same reference draws (repeatable)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--only", nargs="+", default=None, metavar="PLANNER@FILL",
+                        help="simulate only the sampled cells of these groups (dbl@30, ...): the same cells as the "
+                             "whole sample, each one's probabilities in the report; not for --pool")
     parser.add_argument("--out", default=None)
     parser.add_argument("--pool", nargs="+", default=None, metavar="REPORT",
                         help="pool these reports (disjoint samples) into --out; runs no physics")
@@ -337,6 +345,14 @@ def main(argv=None) -> int:
     weight = np.asarray(weight_list, np.float64)
     cell = np.asarray(cell_list, np.int32)
     kind = np.asarray(kind_list)
+    if args.only:  # the same sample, cut down to these groups after sampling (the cells kept are those
+        # the whole run simulates), for a closer look at one group under `--variant`s
+        groups = np.asarray([f"{sources[p][0]}@{sources[p][1]}" for p in pair], dtype=object)
+        keep = np.isin(groups, args.only)
+        if not keep.any():
+            raise SystemExit(f"--only {' '.join(args.only)}: no sampled cell is in these groups "
+                             f"(there are {', '.join(sorted(set(groups)))})")
+        pair, weight, cell, kind = pair[keep], weight[keep], cell[keep], kind[keep]
     is_shortcut = kind != "simulated"
     x, y = cell // env_config.pallet_width, cell % env_config.pallet_width
     decided_fraction = {name: float(mask.sum() / max(1, feasible.sum())) for name, mask in kinds.items()}
@@ -478,6 +494,17 @@ def main(argv=None) -> int:
               f"{mjx_seconds:.1f} s); same draws off knife edge {100 * variant['a_same_draws']['off_knife_edge']:.2f} %, "
               f"on it {variant['a_same_draws']['on_knife_edge']}; mean |dP| {variant['b_probability']['mean_abs_dp']:.4f}; "
               f"confident {variant['b_probability']['confident_agreement']}")
+    if args.only:  # few cells: each one's probabilities, for a look at where MJX and C part
+        report["cells_compared"] = [
+            {"pair": int(pair[i]), "group": f"{sources[pair[i]][0]}@{sources[pair[i]][1]}", "x": int(x[i]),
+             "y": int(y[i]), "kind": str(kind[i]), "box": [int(v) for v in np.asarray(dims[pair[i]])],
+             "com_slack": float(slack[pair[i], x[i], y[i]]), "p_reference": float(p_ref[i]),
+             "p_reference_fresh": float(p_fresh[i]), "p_mjx": float(p_mjx[i]),
+             **{f"p_{name}": float(stable[i].mean()) for name, (_, stable, _) in variants.items()}}
+            for i in range(len(pair))]
+        parted = [c for c in report["cells_compared"] if abs(c["p_mjx"] - c["p_reference"]) > 0.1]
+        for c in parted:
+            print(f"  |dP| > 0.1: {c}")
     if args.out:
         atomic_write_json(args.out, report)
     return 0

@@ -864,6 +864,9 @@ def test_agreement_pool_weights_each_figure_by_its_cells(tmp_path):
     for pair in ([paths[0], paths[0]], paths):
         with pytest.raises(SystemExit, match="the same sample"):
             script.main(["--pool", *pair])
+    json.dump({**second, "args": {"seed": 1, "episodes": 8, "only": ["dbl@5"]}}, open(paths[1], "w"))
+    with pytest.raises(SystemExit, match="some groups only"):  # part of a sample
+        script.main(["--pool", *paths])
     json.dump({**second, "draws": 8}, open(paths[1], "w"))
     with pytest.raises(SystemExit, match="K = 8 draws"):
         script.main(["--pool", *paths])
