@@ -56,6 +56,30 @@ from palletjax.rollout import first_buffer_box, states_at_fill_levels
 from palletjax.types import EnvConfig
 
 
+def sample_pairs(seed: int, episodes: int, fill_levels: tuple[int, ...], env_config: EnvConfig):
+    """A sample's (state, box) pairs: rollouts of each planner, their states at each fill level, each
+    with its first buffered box in a random orientation.
+
+    Returns (states (P, ...), sources [(planner, fill)] * P, dims (P, 3) int32 inches, masses (P,) kg).
+    """
+    env, key = Palletization(env_config), jax.random.key(seed)
+    collected, sources = [], []
+    for index, name in enumerate(("random", "dbl", "hm")):
+        planner = make_planner(name, env_config)
+        states, fills = states_at_fill_levels(env, planner, jax.random.fold_in(key, index), episodes, fill_levels)
+        collected.append(states)
+        sources += [(name, int(f)) for f in fills]
+    states = jax.tree.map(lambda *leaves: jnp.concatenate(leaves), *collected)
+    dims, masses = first_buffer_box(jax.random.fold_in(key, 99), states, env_config)
+    return states, sources, dims, masses
+
+
+def draw_keys(seed: int) -> tuple[jax.Array, jax.Array]:
+    """The keys of a sample's noise draws: (MJX's, which the reference replays; the fresh C run's)."""
+    run_key, fresh_key = jax.random.split(jax.random.fold_in(jax.random.key(seed), 7))
+    return run_key, fresh_key
+
+
 def _reference_task(task):
     return physics.reference_stability(*task)
 
@@ -296,21 +320,9 @@ def main(argv=None) -> int:
 
     device = jax.devices()[0]
     env_config = EnvConfig(buffer_size=args.buffer)
-    env = Palletization(env_config)
     params = physics.PhysicsParams()
-    key = jax.random.key(args.seed)
-
-    # States from each planner at each fill level.
-    collected, sources = [], []
-    for index, name in enumerate(("random", "dbl", "hm")):
-        planner = make_planner(name, env_config)
-        states, fills = states_at_fill_levels(env, planner, jax.random.fold_in(key, index), args.episodes,
-                                              tuple(args.fill_levels))
-        collected.append(states)
-        sources += [(name, int(f)) for f in fills]
-    states = jax.tree.map(lambda *leaves: jnp.concatenate(leaves), *collected)
+    states, sources, dims, masses = sample_pairs(args.seed, args.episodes, tuple(args.fill_levels), env_config)
     num_pairs = len(sources)
-    dims, masses = first_buffer_box(jax.random.fold_in(key, 99), states, env_config)
     labeller = physics.Labeller(env_config, config, params)
     plan = labeller.plan(states, dims)
     features = jax.jit(jax.vmap(lambda h, d: geometry.placement_features(h, d, env_config)))(states.heightmap, dims)
@@ -361,7 +373,7 @@ def main(argv=None) -> int:
           flush=True)
 
     # MJX on every sampled cell (shortcut cells too, to check the shortcuts against MJX as well).
-    run_key, fresh_key = jax.random.split(jax.random.fold_in(key, 7))
+    run_key, fresh_key = draw_keys(args.seed)
     start = time.perf_counter()
     mjx_stable = labeller.rollout_cells(run_key, states, dims, masses, pair, cell)  # (M, K)
     mjx_seconds = time.perf_counter() - start

@@ -874,6 +874,22 @@ def test_agreement_pool_weights_each_figure_by_its_cells(tmp_path):
         script.main(["--pool", *paths, "--seed", "3"])
 
 
+def test_agreement_cells_rebuilds_a_reports_config_and_reads_cells():
+    """`experiments/agreement_cells.py`: a report's physics config, through JSON, is the config it
+    ran (tuples back from lists, fields a newer version added at their defaults); bad cells are refused."""
+    script = load_experiment("agreement_cells")
+    config = PhysicsConfig(max_free=4, free_tiers=(1, 2), early_exit=False, solver_iterations=12, decide_ring=2)
+    stored = json.loads(json.dumps({"physics_config": dataclasses.asdict(config)}))
+    del stored["physics_config"]["decide_ring"]
+    assert script.config_of_report(stored) == dataclasses.replace(config, decide_ring=PhysicsConfig.decide_ring)
+    stored["physics_config"]["decide_ring"] = 2
+    assert script.config_of_report(stored) == config
+    assert script.parse_cell("29:6,12") == (29, 6, 12)
+    for text in ("29:6", "29-6,12", "a:1,2"):
+        with pytest.raises(SystemExit, match="PAIR:X,Y"):
+            script.parse_cell(text)
+
+
 def test_static_neighbour_count_sees_a_support_the_cap_drops():
     """`experiments/static_neighbours.py`: a two-cube tower under a new cube, one free slot for a
     carrier: the lower cube is a static support, kept with room for it and dropped with none."""
