@@ -1,7 +1,9 @@
 """A few cells of a `physics_agreement.py` sample again, MJX and the C reference both under each of
 several physics configurations, on the same noise draws: where MJX and C part, is it MJX's rollout
 (the early exit, the free-body cap, the contacts, its solver) or does C itself move with the
-settings (a reference not converged at the default timestep and iterations)?
+settings (a reference not converged at the default timestep and iterations)? Each cell's row also
+says what its default scene holds: free bodies, static candidates, the statics kept, and how far
+from the new box the candidates are that the `max_static` cap leaves out.
 
 The sample is rebuilt from the report's arguments (seed, episodes, fill levels, buffer) and its
 physics config, so the states, boxes and draws are the report's own; the cells are given by
@@ -24,6 +26,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -50,6 +53,25 @@ def config_of_report(report: dict) -> physics.PhysicsConfig:
     fields = {name: tuple(value) if isinstance(value, list) else value
               for name, value in report["physics_config"].items() if name in known}
     return physics.PhysicsConfig(**fields)
+
+
+def scene_statics(state, dims: np.ndarray, x: int, y: int, env_config: EnvConfig,
+                  config: physics.PhysicsConfig) -> dict:
+    """The default scene of one cell: its free bodies, static candidates and the statics kept, and the
+    gaps (in) from the new box to the candidates the `max_static` cap drops (0: one it touches)."""
+    dims = jnp.asarray(dims, jnp.int32)
+    resting = jnp.max(jax.lax.dynamic_slice(state.heightmap, (x, y), (int(dims[0]), int(dims[1]))))
+    corner = jnp.asarray([x, y, resting], jnp.int32)
+    boxes = physics.scene_boxes(state, corner, dims, env_config, config)
+    lo = state.placed_corner.astype(jnp.float32)
+    gap_new = np.asarray(physics._aabb_gap(corner.astype(jnp.float32), (corner + dims).astype(jnp.float32),
+                                           lo, lo + state.placed_dims.astype(jnp.float32)))
+    kept = np.zeros(env_config.num_boxes, bool)
+    kept[np.asarray(boxes.static_pick)[np.asarray(boxes.static_active)]] = True
+    candidate = np.asarray(boxes.static_candidate)
+    return {"free_bodies": int(np.asarray(boxes.free_used).sum()) + 1, "static_candidates": int(candidate.sum()),
+            "statics_kept": int(kept.sum()),
+            "dropped_gaps_to_new_box": sorted(float(g) for g in gap_new[candidate & ~kept])}
 
 
 def main(argv=None) -> int:
@@ -126,7 +148,9 @@ def main(argv=None) -> int:
     rows = []
     for i, (p, cx, cy) in enumerate(cells):
         row = {"pair": int(p), "group": f"{sources[p][0]}@{sources[p][1]}", "x": int(cx), "y": int(cy),
-               "box": [int(v) for v in np.asarray(dims[p])]}
+               "box": [int(v) for v in np.asarray(dims[p])],
+               "default_scene": scene_statics(jax.tree.map(lambda leaf: leaf[p], states), np.asarray(dims[p]),
+                                              int(cx), int(cy), env_config, base)}
         for name, result in results.items():
             row[f"p_mjx_{name}"] = float(result["mjx"][i].mean())
             row[f"p_reference_{name}"] = float(result["reference"][i].mean())
