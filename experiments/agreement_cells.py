@@ -119,6 +119,11 @@ def main(argv=None) -> int:
             or x.max() >= env_config.pallet_length or y.max() >= env_config.pallet_width:
         raise SystemExit(f"--cell: pairs must be in 0..{len(sources) - 1}, x in 0..{env_config.pallet_length - 1}, "
                          f"y in 0..{env_config.pallet_width - 1}; got {cells}")
+    footprint = np.asarray(dims)[pair, :2]
+    off = (x + footprint[:, 0] > env_config.pallet_length) | (y + footprint[:, 1] > env_config.pallet_width)
+    if off.any():
+        raise SystemExit(f"--cell: the pair's box leaves the pallet at {[cells[i] for i in np.nonzero(off)[0]]} "
+                         "(such cells are 0 without simulating)")
     cell = (x * env_config.pallet_width + y).astype(np.int32)
     params = physics.PhysicsParams()
     run_key, _ = physics_agreement.draw_keys(sample["seed"])
