@@ -47,12 +47,17 @@ def parse_cell(text: str) -> tuple[int, int, int]:
         raise SystemExit(f"--cell {text!r}: expected PAIR:X,Y (integers)") from None
 
 
+def as_tuples(value):
+    """JSON's lists back into the tuples the configs hold (nested ones too); other values as they are."""
+    return tuple(as_tuples(v) for v in value) if isinstance(value, list) else value
+
+
 def config_of_report(report: dict) -> physics.PhysicsConfig:
-    """The report's PhysicsConfig (fields a newer version added keep their defaults)."""
+    """The report's PhysicsConfig: fields a newer version added take the value the report's version ran
+    (`physics.RAN_BEFORE_FIELD`), or else their defaults (fields that changed nothing then)."""
     known = {f.name for f in dataclasses.fields(physics.PhysicsConfig)}
-    fields = {name: tuple(value) if isinstance(value, list) else value
-              for name, value in report["physics_config"].items() if name in known}
-    return physics.PhysicsConfig(**fields)
+    fields = {name: as_tuples(value) for name, value in report["physics_config"].items() if name in known}
+    return physics.PhysicsConfig(**{**physics.RAN_BEFORE_FIELD, **fields})
 
 
 def scene_statics(state, dims: np.ndarray, x: int, y: int, env_config: EnvConfig,
@@ -63,9 +68,7 @@ def scene_statics(state, dims: np.ndarray, x: int, y: int, env_config: EnvConfig
     resting = jnp.max(jax.lax.dynamic_slice(state.heightmap, (x, y), (int(dims[0]), int(dims[1]))))
     corner = jnp.asarray([x, y, resting], jnp.int32)
     boxes = physics.scene_boxes(state, corner, dims, env_config, config)
-    lo = state.placed_corner.astype(jnp.float32)
-    gap_new = np.asarray(physics._aabb_gap(corner.astype(jnp.float32), (corner + dims).astype(jnp.float32),
-                                           lo, lo + state.placed_dims.astype(jnp.float32)))
+    gap_new = np.asarray(boxes.gap_new)
     kept = np.zeros(env_config.num_boxes, bool)
     kept[np.asarray(boxes.static_pick)[np.asarray(boxes.static_active)]] = True
     candidate = np.asarray(boxes.static_candidate)
@@ -110,7 +113,7 @@ def main(argv=None) -> int:
         except (TypeError, ValueError) as error:
             raise SystemExit(f"--variant {text!r}: {error}") from None
 
-    env_config = EnvConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in report["env_config"].items()})
+    env_config = EnvConfig(**{k: as_tuples(v) for k, v in report["env_config"].items()})
     states, sources, dims, masses = physics_agreement.sample_pairs(
         sample["seed"], sample["episodes"], tuple(sample["fill_levels"]), env_config)
     pair = np.asarray([c[0] for c in cells], np.int32)

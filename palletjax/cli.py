@@ -210,7 +210,7 @@ def relabel(args: argparse.Namespace) -> int:
 
     from palletjax import dataset
     from palletjax.io import atomic_write_json
-    from palletjax.physics import Labeller, PhysicsConfig
+    from palletjax.physics import RAN_BEFORE_FIELD, Labeller, PhysicsConfig
     from palletjax.types import EnvConfig
 
     source = dataset.Dataset(args.data)
@@ -249,8 +249,8 @@ def relabel(args: argparse.Namespace) -> int:
         env = {k: tuple(map(tuple, v)) if k == "box_sizes" else tuple(v) if isinstance(v, list) else v
                for k, v in meta["env"].items()}
         physics = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["physics"].items()}
-        # Labels from before the early exit ran every rollout its whole settle time: so do these.
-        physics.setdefault("early_exit", False)
+        # Labels from before a field existed ran its old behaviour (the early exit, the static ranking): so do these.
+        physics = {**RAN_BEFORE_FIELD, **physics}
         try:
             env_config = EnvConfig(**env)
             physics_config = PhysicsConfig(**{**physics, "num_draws": args.draws})

@@ -4,8 +4,8 @@ What is simulated (the design that makes MJX fast, see README "Physics"):
   * free: the new box, plus the boxes that carry it (those under its footprint whose top is its
     resting height, and what carries those, recursively), the highest `max_free - 1` of them;
   * static: up to `max_static` other boxes within `neighbour_gap` of a free box (walls it can lean on,
-    carriers below the free ones); static geoms share the world body, so static-static pairs cost
-    nothing;
+    carriers below the free ones), those carrying a free box first, then the new box's neighbours;
+    static geoms share the world body, so static-static pairs cost nothing;
   * absent: every other box;
   * not simulated at all: cells that leave the pallet or the height limit (label 0), and, when
     `skip_floor`, cells whose box rests on the floor (label 1: nothing under it can give way).
@@ -56,6 +56,12 @@ class PhysicsConfig:
     # off the knife edge it agreed with C as well (100 %), on it worse (78 % vs 96 %): off by default.
     solid_carriers_static: bool = False
     max_static: int = 8  # S: static neighbours
+    # Which static candidates the cap of S keeps: first those that carry a free body or the new box, then
+    # those within `neighbour_gap` of the new box, nearest first, then the rest, nearest to a free body
+    # first; ties by index. False: nearest to any free body first, ties by index (the ranking before
+    # 2026-12-17, which at 30 boxes could drop a wall the new box touches for one 2 to 8 in away from it:
+    # README "Physics").
+    static_new_box_first: bool = True
     neighbour_gap: float = 1.0  # in; boxes farther than this from every free box are left out
     drop_height: float = 0.02  # in; the new box starts this far above its resting height
     move_threshold: float = 0.5  # in; a box that moved farther is unstable
@@ -124,8 +130,10 @@ class PhysicsConfig:
                 raise ValueError(f"PhysicsConfig.{name} must be a number in {low}..{high}, got {value!r}")
             if not (low <= value <= high):
                 raise ValueError(f"PhysicsConfig.{name} must be in {low}..{high}, got {value!r}")
-        if not isinstance(self.early_exit, (bool, np.bool_)):
-            raise ValueError(f"PhysicsConfig.early_exit must be True or False, got {self.early_exit!r}")
+        for name in ("early_exit", "static_new_box_first", "solid_carriers_static", "skip_floor", "skip_solid",
+                     "skip_toppling"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"PhysicsConfig.{name} must be True or False, got {getattr(self, name)!r}")
         if any(not (1 <= tier <= self.max_free) for tier in self.free_tiers):
             raise ValueError(f"PhysicsConfig.free_tiers must lie in 1..max_free={self.max_free}, got {self.free_tiers!r}")
 
@@ -150,6 +158,14 @@ class PhysicsConfig:
     def rest_steps(self) -> int:
         """Steps before which a rest verdict is not taken: `rest_after` rounded up to whole steps."""
         return int(np.ceil(round(self.rest_after / self.timestep, 6)))
+
+
+# Fields that a record (a dataset shard's meta, an experiment's report) written before they existed
+# lacks, and the value its labels ran with: read such a record back with these, not today's defaults.
+RAN_BEFORE_FIELD = {
+    "early_exit": False,  # every rollout ran its whole settle time
+    "static_new_box_first": False,  # statics nearest to any free body first, ties by index
+}
 
 
 def default_tiers(max_free: int) -> tuple[int, ...]:
@@ -270,13 +286,18 @@ def _carrying(state: EnvState, config: EnvConfig) -> tuple[jax.Array, jax.Array]
     return carries, area
 
 
-def carriers(state: EnvState, corner: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
-    """(B,) bool: placed boxes that carry a box at corner (3,) with dims (3,), directly or through others."""
+def _direct_carriers(state: EnvState, corner: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
+    """(B,) bool: placed boxes whose top is the base of a box at corner (3,) with dims (3,), bases overlapping."""
     lo = state.placed_corner
     hi = state.placed_corner + state.placed_dims
     valid = jnp.arange(config.num_boxes) < state.num_placed
     overlap = jnp.minimum(hi[:, :2], corner[:2] + dims[:2]) - jnp.maximum(lo[:, :2], corner[:2])
-    direct = valid & (hi[:, 2] == corner[2]) & jnp.all(overlap > 0, axis=-1)
+    return valid & (hi[:, 2] == corner[2]) & jnp.all(overlap > 0, axis=-1)
+
+
+def carriers(state: EnvState, corner: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
+    """(B,) bool: placed boxes that carry a box at corner (3,) with dims (3,), directly or through others."""
+    direct = _direct_carriers(state, corner, dims, config)
     carries, _ = _carrying(state, config)
     closure = direct
     for _ in range(_stack_depth(config)):
@@ -311,6 +332,7 @@ class SceneBoxes(NamedTuple):
     static_active: jax.Array  # (S,) bool
     static_pick: jax.Array  # (S,) int32
     static_candidate: jax.Array  # (B,) bool: within `neighbour_gap` of the new box or a free one (before the cap)
+    gap_new: jax.Array  # (B,) float32 in: each placed box's gap to the new box (<= 0: touching)
 
 
 def scene_boxes(state: EnvState, corner: jax.Array, dims: jax.Array, env_config: EnvConfig,
@@ -318,8 +340,10 @@ def scene_boxes(state: EnvState, corner: jax.Array, dims: jax.Array, env_config:
     """The free and static boxes of the scene of a new box of oriented dims (3,) at corner (3,).
 
     Free: the highest carriers that may move (they move first when the new box pushes), at most
-    `max_free` - 1, ties by index. Static: the nearest other boxes within `neighbour_gap` of the new
-    box or any free carrier, at most `max_static`, ties by index.
+    `max_free` - 1, ties by index. Static: the other boxes within `neighbour_gap` of the new box or any
+    free carrier, at most `max_static`: with `static_new_box_first`, those carrying the new box or a
+    free one, then the new box's neighbours by their gap to it, then the rest by their gap to the
+    nearest free box; without, all by that nearest gap. Ties by index.
     """
     num_boxes = env_config.num_boxes
     valid = jnp.arange(num_boxes) < state.num_placed
@@ -338,9 +362,20 @@ def scene_boxes(state: EnvState, corner: jax.Array, dims: jax.Array, env_config:
     gap_free = jnp.where(free_used[:, None], gap_free, jnp.inf)
     gap = jnp.minimum(gap_new, jnp.min(gap_free, axis=0, initial=jnp.inf))
     static_candidate = valid & ~is_free & (gap <= config.neighbour_gap)
-    static_score = jnp.where(static_candidate, -gap - 1e-3 * jnp.arange(num_boxes) / num_boxes, -jnp.inf)
-    static_active, static_pick = _top(static_score, config.max_static)
-    return SceneBoxes(free_used, free_pick, static_active, static_pick, static_candidate)
+    if config.static_new_box_first:
+        carries, _ = _carrying(state, env_config)  # carries[i, j]: j carries i
+        holds = _direct_carriers(state, corner, dims, env_config) | jnp.any(carries & is_free[:, None], axis=0)
+        near_new = gap_new <= config.neighbour_gap
+        tier = jnp.where(holds, 2, jnp.where(near_new, 1, 0))
+        rank_gap = jnp.where(near_new & ~holds, gap_new, gap)
+    else:
+        tier, rank_gap = jnp.zeros((num_boxes,), jnp.int32), gap
+    tier = jnp.where(static_candidate, tier, -1)  # non-candidates last
+    order = jnp.lexsort((jnp.arange(num_boxes), rank_gap, -tier))  # the last key sorts first
+    picked = jnp.concatenate([order, jnp.zeros((max(0, config.max_static - num_boxes),), order.dtype)])
+    static_pick = picked[: config.max_static].astype(jnp.int32)
+    static_active = static_candidate[static_pick] & (jnp.arange(config.max_static) < num_boxes)
+    return SceneBoxes(free_used, free_pick, static_active, static_pick, static_candidate, gap_new)
 
 
 def local_scene(
@@ -358,7 +393,9 @@ def local_scene(
     `drop_height` above its resting height; placed boxes sit at their settled poses.
     """
     num_free, num_static = config.max_free, config.max_static
-    free_used, free_pick, static_active, static_pick, _ = scene_boxes(state, corner, dims, env_config, config)
+    boxes = scene_boxes(state, corner, dims, env_config, config)
+    free_used, free_pick = boxes.free_used, boxes.free_pick
+    static_active, static_pick = boxes.static_active, boxes.static_pick
 
     half = state.placed_dims.astype(jnp.float32) / 2.0
     new_half = dims.astype(jnp.float32) / 2.0

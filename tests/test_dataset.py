@@ -24,7 +24,7 @@ from palletjax.cli import main
 from palletjax.dataset import Dataset, DatasetError
 from palletjax.env import Palletization
 from palletjax.heuristics import make_planner
-from palletjax.physics import Labeller, Labels, plan_cells, PhysicsConfig
+from palletjax.physics import RAN_BEFORE_FIELD, Labeller, Labels, plan_cells, PhysicsConfig
 from palletjax.types import EnvConfig
 
 from conftest import replay_heightmap
@@ -578,6 +578,31 @@ def test_relabel_command_resumes_after_a_kill_with_the_draws_it_would_have_had(c
     assert main([*argv, "--json", str(tmp_path / "resumed.json")]) == 0
     assert json.load(open(tmp_path / "resumed.json"))["written"] == len(samples) - half
     assert_samples_equal(Dataset(str(tmp_path / "fresh")).load(), uninterrupted)  # the same draws, in order
+
+
+def test_relabel_runs_an_old_shards_physics_as_it_ran(collected, tmp_path, monkeypatch):
+    """A shard recorded before a PhysicsConfig field existed is relabelled with the value its labels
+    ran (`physics.RAN_BEFORE_FIELD`: whole-length rollouts, the old static ranking), not today's
+    default, and the output records it."""
+    samples, _ = collected
+    physics_fields = dataclasses.asdict(PhysicsConfig(num_draws=1))
+    for name in RAN_BEFORE_FIELD:
+        del physics_fields[name]
+    Dataset(str(tmp_path / "data")).append(samples, COLLECT_CONFIG,
+                                           {"env": dataclasses.asdict(COLLECT_CONFIG), "physics": physics_fields})
+    seen = []
+
+    class Recording(KeyedLabeller):
+        def __init__(self, env_config, physics_config, devices=None):
+            seen.append(physics_config)
+            super().__init__(env_config, physics_config, devices)
+
+    monkeypatch.setattr("palletjax.physics.Labeller", Recording)
+    assert main(["relabel", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "fresh"), "--draws", "2"]) == 0
+    assert len(seen) == 1 and not seen[0].early_exit and not seen[0].static_new_box_first
+    assert PhysicsConfig().early_exit and PhysicsConfig().static_new_box_first  # the defaults are otherwise
+    recorded = Dataset(str(tmp_path / "fresh")).shards[0]["meta"]["physics"]
+    assert recorded["early_exit"] is False and recorded["static_new_box_first"] is False
 
 
 def test_relabel_replaces_or_pools_the_stored_draws(collected):

@@ -876,7 +876,8 @@ def test_agreement_pool_weights_each_figure_by_its_cells(tmp_path):
 
 def test_agreement_cells_rebuilds_a_reports_config_and_reads_cells():
     """`experiments/agreement_cells.py`: a report's physics config, through JSON, is the config it
-    ran (tuples back from lists, fields a newer version added at their defaults); bad cells are refused."""
+    ran (tuples back from lists, fields a newer version added at what the report's version ran, else their
+    defaults); bad cells are refused."""
     script = load_experiment("agreement_cells")
     config = PhysicsConfig(max_free=4, free_tiers=(1, 2), early_exit=False, solver_iterations=12, decide_ring=2)
     stored = json.loads(json.dumps({"physics_config": dataclasses.asdict(config)}))
@@ -884,6 +885,9 @@ def test_agreement_cells_rebuilds_a_reports_config_and_reads_cells():
     assert script.config_of_report(stored) == dataclasses.replace(config, decide_ring=PhysicsConfig.decide_ring)
     stored["physics_config"]["decide_ring"] = 2
     assert script.config_of_report(stored) == config
+    del stored["physics_config"]["static_new_box_first"]  # a report from before the field ran the old ranking
+    assert script.config_of_report(stored) == dataclasses.replace(config, static_new_box_first=False)
+    assert script.as_tuples([[6, 6, 6], [10, 8, 6]]) == ((6, 6, 6), (10, 8, 6))
     assert script.parse_cell("29:6,12") == (29, 6, 12)
     for text in ("29:6", "29-6,12", "a:1,2"):
         with pytest.raises(SystemExit, match="PAIR:X,Y"):
@@ -898,5 +902,46 @@ def test_static_neighbour_count_sees_a_support_the_cap_drops():
     corner, dims = jnp.asarray([0, 0, 12]), jnp.asarray(CUBE_DIMS)
     for max_static, dropped in ((8, 0), (0, 1)):
         config = PhysicsConfig(max_free=2, max_static=max_static, free_tiers=())
-        candidates, supports, drops, kept_other = (int(v) for v in script.cell_counts(tower, corner, dims, ENV, config))
-        assert (candidates, supports, drops, kept_other) == (1, 1, dropped, 0), (max_static, candidates, supports, drops)
+        counts = tuple(int(v) for v in script.cell_counts(tower, corner, dims, ENV, config))
+        assert counts == (1, 1, dropped, 0, 0), (max_static, counts)
+    # The four-cube scene of the next test, two static slots: the old ranking drops the cube the new one
+    # touches (and keeps the first-placed one, no support); the default drops the first-placed one.
+    for new_box_first, counts in ((False, (3, 1, 0, 1, 1)), (True, (3, 1, 0, 1, 0))):
+        config = PhysicsConfig(max_free=2, max_static=2, free_tiers=(), static_new_box_first=new_box_first)
+        assert tuple(int(v) for v in script.cell_counts(four_cube_scene(), corner, dims, ENV, config)) == counts
+
+
+def four_cube_scene():
+    """Cubes at (6, 0) and (0, 0) on the floor, then one on each: a two-cube tower with a cube beside
+    its foot and one beside its top (placement indices 0 side, 1 foot, 2 top, 3 beside the top)."""
+    return build((CUBE, 6, 0, TOWER_MASS), (CUBE, 0, 0, TOWER_MASS), (CUBE, 0, 0, TOWER_MASS),
+                 (CUBE, 6, 0, TOWER_MASS))
+
+
+def test_static_cap_keeps_supports_then_the_new_box_neighbours():
+    """A cube on a two-cube tower, one free carrier (the upper tower cube): three static candidates,
+    all touching a free body (gap 0): a cube beside the tower's foot (placed first), the tower's foot
+    (it carries the free cube) and a cube beside the free cube that the new cube also touches at an
+    edge. The cap keeps the foot first, then the new cube's neighbour; the old ranking (nearest to any
+    free body, ties by index) kept the first-placed cube instead of either."""
+    state = four_cube_scene()
+    side, foot, carrier, beside = 0, 1, 2, 3
+    corner, dims = jnp.asarray([0, 0, 12]), jnp.asarray(CUBE_DIMS)
+
+    def kept(max_static, new_box_first):
+        config = PhysicsConfig(max_free=2, max_static=max_static, free_tiers=(), static_new_box_first=new_box_first)
+        boxes = physics.scene_boxes(state, corner, dims, ENV, config)
+        assert [int(i) for i in boxes.free_pick[boxes.free_used]] == [carrier]
+        assert np.flatnonzero(np.asarray(boxes.static_candidate)).tolist() == [side, foot, beside]
+        np.testing.assert_array_equal(np.asarray(boxes.gap_new)[:4], [6.0, 6.0, 0.0, 0.0])
+        return [int(i) for i in boxes.static_pick[boxes.static_active]]
+
+    assert kept(1, True) == [foot]
+    assert kept(2, True) == [foot, beside]
+    assert kept(3, True) == [foot, beside, side]
+    assert kept(4, True) == [foot, beside, side]  # a slot more than candidates stays empty
+    assert kept(1, False) == [side]
+    assert kept(2, False) == [side, foot]
+    assert kept(3, False) == [side, foot, beside]
+    with pytest.raises(ValueError, match="static_new_box_first must be True or False"):
+        PhysicsConfig(static_new_box_first=1)
