@@ -180,9 +180,9 @@ def pool_reports(reports: list[dict], names: list[str]) -> dict:
             raise ValueError(f"--pool {names[i]} and {names[j]} hold the same sample (the same seed?)")
     simulated = [r["cells"] - r["shortcut_cells_sampled"] for r in reports]
     knife = [round(r["knife_edge_fraction"] * n) for r, n in zip(reports, simulated)]
-    fields = sorted(set().union(*(r["physics_config"] for r in reports)))
-    differences = {f: [r["physics_config"].get(f) for r in reports] for f in fields
-                   if len({json.dumps(r["physics_config"].get(f)) for r in reports}) > 1}
+    ran = [{**physics.RAN_BEFORE_FIELD, **r["physics_config"]} for r in reports]  # old reports: what they ran
+    fields = sorted(set().union(*ran))
+    differences = {f: [c.get(f) for c in ran] for f in fields if len({json.dumps(c.get(f)) for c in ran}) > 1}
     groups = sorted(set().union(*(r["by_source"] for r in reports)))
     kinds = sorted(set().union(*(r["shortcut_cells"] for r in reports)))
     by_source = {}

@@ -940,8 +940,26 @@ def test_static_cap_keeps_supports_then_the_new_box_neighbours():
     assert kept(2, True) == [foot, beside]
     assert kept(3, True) == [foot, beside, side]
     assert kept(4, True) == [foot, beside, side]  # a slot more than candidates stays empty
+    assert kept(ENV.num_boxes + 2, True) == [foot, beside, side]  # more slots than placed boxes
     assert kept(1, False) == [side]
     assert kept(2, False) == [side, foot]
     assert kept(3, False) == [side, foot, beside]
     with pytest.raises(ValueError, match="static_new_box_first must be True or False"):
         PhysicsConfig(static_new_box_first=1)
+
+
+def test_static_cap_ranks_the_new_box_neighbours_by_their_gap_to_it():
+    """A cube tower on x 1..7 carries the new cube (x 0..6); a cube beside the tower on x 7..13 touches
+    the tower (gap 0) and is 1 in from the new cube; a cube resting on both at x 6..12 touches the new
+    cube. One static slot: the default keeps the cube the new one touches; the old ranking (gap 0 to
+    the tower for both, ties by index) kept the first-placed one."""
+    state = build((CUBE, 1, 0, TOWER_MASS), (CUBE, 7, 0, TOWER_MASS), (CUBE, 6, 0, TOWER_MASS))
+    tower, beside_tower, touching = 0, 1, 2
+    corner, dims = jnp.asarray([0, 0, 6]), jnp.asarray(CUBE_DIMS)
+    for new_box_first, expected in ((True, touching), (False, beside_tower)):
+        config = PhysicsConfig(max_free=2, max_static=1, free_tiers=(), static_new_box_first=new_box_first)
+        boxes = physics.scene_boxes(state, corner, dims, ENV, config)
+        assert [int(i) for i in boxes.free_pick[boxes.free_used]] == [tower]
+        np.testing.assert_array_equal(np.asarray(boxes.gap_new)[:3], [0.0, 1.0, 0.0])
+        assert np.flatnonzero(np.asarray(boxes.static_candidate)).tolist() == [beside_tower, touching]
+        assert [int(i) for i in boxes.static_pick[boxes.static_active]] == [expected], new_box_first
