@@ -33,7 +33,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import physics_agreement  # noqa: E402  (the sample's pairs and draws, the variant parser)
 
 from palletjax import physics  # noqa: E402
-from palletjax.io import atomic_write_json  # noqa: E402
+from palletjax.io import as_tuples, atomic_write_json  # noqa: E402
 from palletjax.types import EnvConfig  # noqa: E402
 
 
@@ -45,11 +45,6 @@ def parse_cell(text: str) -> tuple[int, int, int]:
         return int(pair), int(x), int(y)
     except ValueError:
         raise SystemExit(f"--cell {text!r}: expected PAIR:X,Y (integers)") from None
-
-
-def as_tuples(value):
-    """JSON's lists back into the tuples the configs hold (nested ones too); other values as they are."""
-    return tuple(as_tuples(v) for v in value) if isinstance(value, list) else value
 
 
 def config_of_report(report: dict) -> physics.PhysicsConfig:

@@ -107,9 +107,9 @@ def main(argv=None) -> int:
               f"{row['mean_static_candidates']:.1f} static candidates a cell, the cap of {config.max_static} binds "
               f"on {100 * row['cap_binds_fraction']:.0f} %; {row['cells_with_a_static_support']} cells have a "
               f"static support; " + "; ".join(
-                  f"{name} ranking: {r['cells_dropping_a_support']} drop a support, "
-                  f"{r['cells_dropping_a_box_the_new_box_touches']} a box the new box touches"
-                  for name, r in ((n, row[n]) for n in rankings)))
+                  f"{name} ranking: {row[name]['cells_dropping_a_support']} drop a support, "
+                  f"{row[name]['cells_dropping_a_box_the_new_box_touches']} a box the new box touches"
+                  for name in rankings))
     if args.out:
         atomic_write_json(args.out, report)
     return 0

@@ -209,7 +209,7 @@ def relabel(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from palletjax import dataset
-    from palletjax.io import atomic_write_json
+    from palletjax.io import as_tuples, atomic_write_json
     from palletjax.physics import RAN_BEFORE_FIELD, Labeller, PhysicsConfig
     from palletjax.types import EnvConfig
 
@@ -246,9 +246,8 @@ def relabel(args: argparse.Namespace) -> int:
         arrays = source.read_shard(entry)
         if set(arrays["sample_hash"].tolist()) <= done:
             continue  # written by an earlier run of the same command
-        env = {k: tuple(map(tuple, v)) if k == "box_sizes" else tuple(v) if isinstance(v, list) else v
-               for k, v in meta["env"].items()}
-        physics = {k: tuple(v) if isinstance(v, list) else v for k, v in meta["physics"].items()}
+        env = {k: as_tuples(v) for k, v in meta["env"].items()}
+        physics = {k: as_tuples(v) for k, v in meta["physics"].items()}
         # Labels from before a field existed ran its old behaviour (the early exit, the static ranking): so do these.
         physics = {**RAN_BEFORE_FIELD, **physics}
         try:

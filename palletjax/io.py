@@ -51,3 +51,8 @@ def json_bytes(payload: Any) -> bytes:
 def atomic_write_json(path: str, payload: Any) -> None:
     """JSON-encode `payload` (`json_bytes`) and write it atomically."""
     atomic_write_bytes(path, json_bytes(payload))
+
+
+def as_tuples(value: Any) -> Any:
+    """JSON's lists back into the tuples a frozen config holds (nested ones too); other values as they are."""
+    return tuple(as_tuples(v) for v in value) if isinstance(value, list) else value

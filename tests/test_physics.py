@@ -28,6 +28,7 @@ import pytest
 from scipy.spatial import ConvexHull
 
 from palletjax import geometry, physics
+from palletjax import io as palletjax_io
 from palletjax.env import Judgement, Palletization, encode_action
 from palletjax.physics import Labeller, Noise, PhysicsConfig, PhysicsJudge, PhysicsParams
 from palletjax.types import EnvConfig
@@ -887,7 +888,7 @@ def test_agreement_cells_rebuilds_a_reports_config_and_reads_cells():
     assert script.config_of_report(stored) == config
     del stored["physics_config"]["static_new_box_first"]  # a report from before the field ran the old ranking
     assert script.config_of_report(stored) == dataclasses.replace(config, static_new_box_first=False)
-    assert script.as_tuples([[6, 6, 6], [10, 8, 6]]) == ((6, 6, 6), (10, 8, 6))
+    assert palletjax_io.as_tuples([[6, 6, 6], [10, 8, 6]]) == ((6, 6, 6), (10, 8, 6))
     assert script.parse_cell("29:6,12") == (29, 6, 12)
     for text in ("29:6", "29-6,12", "a:1,2"):
         with pytest.raises(SystemExit, match="PAIR:X,Y"):
