@@ -295,24 +295,32 @@ def _direct_carriers(state: EnvState, corner: jax.Array, dims: jax.Array, config
     return valid & (hi[:, 2] == corner[2]) & jnp.all(overlap > 0, axis=-1)
 
 
-def carriers(state: EnvState, corner: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
-    """(B,) bool: placed boxes that carry a box at corner (3,) with dims (3,), directly or through others."""
-    direct = _direct_carriers(state, corner, dims, config)
-    carries, _ = _carrying(state, config)
+def _carrier_closure(direct: jax.Array, carries: jax.Array, config: EnvConfig) -> jax.Array:
+    """(B,) bool: the boxes under the direct carriers (B,) through carries[i, j] (j carries i), them included."""
     closure = direct
     for _ in range(_stack_depth(config)):
         closure = closure | jnp.any(carries & closure[:, None], axis=0)
     return closure
 
 
+def carriers(state: EnvState, corner: jax.Array, dims: jax.Array, config: EnvConfig) -> jax.Array:
+    """(B,) bool: placed boxes that carry a box at corner (3,) with dims (3,), directly or through others."""
+    carries, _ = _carrying(state, config)
+    return _carrier_closure(_direct_carriers(state, corner, dims, config), carries, config)
+
+
+def _may_move(carried: jax.Array, state: EnvState, env_config: EnvConfig, config: PhysicsConfig) -> jax.Array:
+    """(B,) bool: the carriers (B,) left free; with `solid_carriers_static`, solid ones stay static."""
+    if config.solid_carriers_static:
+        carried = carried & ~solid_boxes(state, env_config)
+    return carried
+
+
 def free_candidates(
     state: EnvState, corner: jax.Array, dims: jax.Array, env_config: EnvConfig, config: PhysicsConfig
 ) -> jax.Array:
     """(B,) bool: the carriers that may move; solid ones (whole base on solid boxes) stay static."""
-    carried = carriers(state, corner, dims, env_config)
-    if config.solid_carriers_static:
-        carried = carried & ~solid_boxes(state, env_config)
-    return carried
+    return _may_move(carriers(state, corner, dims, env_config), state, env_config, config)
 
 
 def _top(score: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
@@ -350,7 +358,9 @@ def scene_boxes(state: EnvState, corner: jax.Array, dims: jax.Array, env_config:
     lo = state.placed_corner.astype(jnp.float32)
     hi = lo + state.placed_dims.astype(jnp.float32)
 
-    carried = free_candidates(state, corner, dims, env_config, config)
+    direct = _direct_carriers(state, corner, dims, env_config)  # (B,) bool: carry the new box
+    carries, _ = _carrying(state, env_config)  # (B, B) bool: carries[i, j], j carries i
+    carried = _may_move(_carrier_closure(direct, carries, env_config), state, env_config, config)
     free_score = jnp.where(carried, lo[:, 2] * num_boxes + jnp.arange(num_boxes), -jnp.inf)
     free_used, free_pick = _top(free_score, config.max_free - 1)
     is_free = jnp.zeros((num_boxes,), bool).at[free_pick].max(free_used)
@@ -363,8 +373,7 @@ def scene_boxes(state: EnvState, corner: jax.Array, dims: jax.Array, env_config:
     gap = jnp.minimum(gap_new, jnp.min(gap_free, axis=0, initial=jnp.inf))
     static_candidate = valid & ~is_free & (gap <= config.neighbour_gap)
     if config.static_new_box_first:
-        carries, _ = _carrying(state, env_config)  # carries[i, j]: j carries i
-        holds = _direct_carriers(state, corner, dims, env_config) | jnp.any(carries & is_free[:, None], axis=0)
+        holds = direct | jnp.any(carries & is_free[:, None], axis=0)
         near_new = gap_new <= config.neighbour_gap
         tier = jnp.where(holds, 2, jnp.where(near_new, 1, 0))
         rank_gap = jnp.where(near_new & ~holds, gap_new, gap)
