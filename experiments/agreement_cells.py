@@ -1,7 +1,10 @@
 """A few cells of a `physics_agreement.py` sample again, MJX and the C reference both under each of
 several physics configurations, on the same noise draws: where MJX and C part, is it MJX's rollout
 (the early exit, the free-body cap, the contacts, its solver) or does C itself move with the
-settings (a reference not converged at the default timestep and iterations)? Each cell's row also
+settings (a reference not converged at the default timestep and iterations)? C is also run on MJX's
+own scenes (`physics.local_reference_stability`: the same free and fixed boxes): where it sides with
+MJX, what parts them is what the local scene leaves out; where it sides with the full reference, the
+two engines part on one scene. Each cell's row also
 says what its default scene holds: free bodies, static candidates, the statics kept, and how far
 from the new box the candidates are that the `max_static` cap leaves out.
 
@@ -143,9 +146,16 @@ def main(argv=None) -> int:
         reference = np.zeros_like(mjx)
         for p, stable in zip(np.unique(pair), chunks):
             reference[pair == p] = stable
-        results[name] = {"overrides": overrides, "mjx_seconds": mjx_seconds,
-                         "reference_seconds": time.perf_counter() - start, "mjx": mjx, "reference": reference}
-        print(f"{name} {overrides}: MJX {mjx_seconds:.0f} s, C {results[name]['reference_seconds']:.0f} s", flush=True)
+        reference_seconds = time.perf_counter() - start
+        # C on MJX's own scenes (the same free and fixed boxes, the same draws): the engines alone.
+        scenes = jax.tree.map(np.asarray, physics.drawn_scenes(run_key, states, dims, masses, jnp.asarray(pair),
+                                                               jnp.asarray(cell), env_config, config, params))
+        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+            local = np.stack(pool.starmap(physics.local_reference_stability,
+                                          [(jax.tree.map(lambda leaf: leaf[i], scenes), config) for i in range(len(cells))]))
+        results[name] = {"overrides": overrides, "mjx_seconds": mjx_seconds, "reference_seconds": reference_seconds,
+                         "mjx": mjx, "reference": reference, "local_reference": local}
+        print(f"{name} {overrides}: MJX {mjx_seconds:.0f} s, C {reference_seconds:.0f} s", flush=True)
 
     default = results["default"]
     rows = []
@@ -157,6 +167,7 @@ def main(argv=None) -> int:
         for name, result in results.items():
             row[f"p_mjx_{name}"] = float(result["mjx"][i].mean())
             row[f"p_reference_{name}"] = float(result["reference"][i].mean())
+            row[f"p_local_reference_{name}"] = float(result["local_reference"][i].mean())
         rows.append(row)
         print("  " + ", ".join(f"{k} {v}" for k, v in row.items()))
     summary = {name: {
@@ -166,12 +177,21 @@ def main(argv=None) -> int:
         "mjx_per_draw_vs_default_mjx": float(np.mean(result["mjx"] == default["mjx"])),
         "reference_per_draw_vs_default_reference": float(np.mean(result["reference"] == default["reference"])),
         "mjx_per_draw_vs_default_reference": float(np.mean(result["mjx"] == default["reference"])),
+        "mean_abs_dp_mjx_vs_local_reference": float(np.mean(np.abs(result["mjx"].mean(1)
+                                                                   - result["local_reference"].mean(1)))),
+        "mean_abs_dp_local_vs_reference": float(np.mean(np.abs(result["local_reference"].mean(1)
+                                                               - result["reference"].mean(1)))),
+        "mjx_per_draw_vs_local_reference": float(np.mean(result["mjx"] == result["local_reference"])),
+        "local_per_draw_vs_reference": float(np.mean(result["local_reference"] == result["reference"])),
     } for name, result in results.items()}
     for name, scores in summary.items():
         print(f"{name}: mean |dP| MJX vs C {scores['mean_abs_dp_mjx_vs_reference']:.3f}; per draw, MJX vs default "
               f"MJX {scores['mjx_per_draw_vs_default_mjx']:.3f}, C vs default C "
               f"{scores['reference_per_draw_vs_default_reference']:.3f}, MJX vs default C "
-              f"{scores['mjx_per_draw_vs_default_reference']:.3f}")
+              f"{scores['mjx_per_draw_vs_default_reference']:.3f}; C on MJX's scenes: vs MJX "
+              f"{scores['mean_abs_dp_mjx_vs_local_reference']:.3f} ({scores['mjx_per_draw_vs_local_reference']:.3f} "
+              f"per draw), vs C {scores['mean_abs_dp_local_vs_reference']:.3f} "
+              f"({scores['local_per_draw_vs_reference']:.3f} per draw)")
     if args.out:
         atomic_write_json(args.out, {"report": args.report, "device": jax.devices()[0].device_kind,
                                      "sample": sample, "draws": base.num_draws, "cells": rows, "configs": summary})

@@ -482,9 +482,13 @@ def main(argv=None) -> int:
         for level in args.fill_levels:
             rows = sim & (source_name == name) & (source_fill == level)
             if rows.any():
-                report["by_source"][f"{name}@{level}"] = {
+                group = f"{name}@{level}"
+                report["by_source"][group] = {
                     "cells": int(rows.sum()), "reference_stable": float(p_ref[rows].mean()),
                     **probability_agreement(p_mjx[rows], p_ref[rows])}
+                for variant, (_, stable, _) in variants.items():
+                    report["variants"][variant].setdefault("by_source", {})[group] = probability_agreement(
+                        stable[rows].mean(1), p_ref[rows])
     print(f"device {device.device_kind}: MJX {mjx_seconds:.1f} s, C reference ({args.workers} workers) "
           f"{reference_seconds:.1f} s")
     print(f"(a) same draws: {100 * report['a_same_draws']['all']:.2f} % agree; off knife edge "

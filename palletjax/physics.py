@@ -2,7 +2,8 @@
 
 What is simulated (the design that makes MJX fast, see README "Physics"):
   * free: the new box, plus the boxes that carry it (those under its footprint whose top is its
-    resting height, and what carries those, recursively), the highest `max_free - 1` of them;
+    resting height, and what carries those, recursively), the highest `max_free - 1` of them; with
+    `free_neighbours`, then the boxes resting on those carriers and those beside the new box;
   * static: up to `max_static` other boxes within `neighbour_gap` of a free box (walls it can lean on,
     carriers below the free ones), those carrying a free box first, then the new box's neighbours;
     static geoms share the world body, so static-static pairs cost nothing;
@@ -11,7 +12,9 @@ What is simulated (the design that makes MJX fast, see README "Physics"):
     `skip_floor`, cells whose box rests on the floor (label 1: nothing under it can give way).
 The labeller's rollouts stop once their verdict is settled (`PhysicsConfig.early_exit`) and stream
 through a batch of fixed width (`Labeller._rollout_chunks`); the environment's judge settles the whole time.
-The C reference (`reference_stability`) simulates every box free, with the same noise draws.
+The C reference (`reference_stability`) simulates every box free, with the same noise draws;
+`local_reference_stability` runs C on MJX's own scenes, to tell the two engines apart from what the
+local scene leaves out.
 
 Units: the environment's inches (and degrees) outside, SI (m, kg, s) inside the MuJoCo models.
 Quaternions are (w, x, y, z).
@@ -55,6 +58,10 @@ class PhysicsConfig:
     # Solid carriers (`solid_boxes`) as static instead of free: measured on a tower-and-overhang scene,
     # off the knife edge it agreed with C as well (100 %), on it worse (78 % vs 96 %): off by default.
     solid_carriers_static: bool = False
+    # Free too, after the carriers (while free slots last): the boxes resting on a free carrier (their
+    # weight holds it down) and those within `neighbour_gap` of the new box (a noisy placement that
+    # overlaps a wall shoves it instead of bouncing off a fixed one). The all-free reference has both.
+    free_neighbours: bool = False
     max_static: int = 8  # S: static neighbours
     # Which static candidates the cap of S keeps: first those that carry a free body or the new box, then
     # those within `neighbour_gap` of the new box, nearest first, then the rest, nearest to a free body
@@ -130,8 +137,8 @@ class PhysicsConfig:
                 raise ValueError(f"PhysicsConfig.{name} must be a number in {low}..{high}, got {value!r}")
             if not (low <= value <= high):
                 raise ValueError(f"PhysicsConfig.{name} must be in {low}..{high}, got {value!r}")
-        for name in ("early_exit", "static_new_box_first", "solid_carriers_static", "skip_floor", "skip_solid",
-                     "skip_toppling"):
+        for name in ("early_exit", "static_new_box_first", "solid_carriers_static", "free_neighbours", "skip_floor",
+                     "skip_solid", "skip_toppling"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"PhysicsConfig.{name} must be True or False, got {getattr(self, name)!r}")
         if any(not (1 <= tier <= self.max_free) for tier in self.free_tiers):
@@ -316,11 +323,39 @@ def _may_move(carried: jax.Array, state: EnvState, env_config: EnvConfig, config
     return carried
 
 
+class _FreeSets(NamedTuple):
+    direct: jax.Array  # (B,) bool: carry the new box
+    carries: jax.Array  # (B, B) bool: carries[i, j], j carries i
+    carried: jax.Array  # (B,) bool: the carriers that may move
+    extra: jax.Array  # (B,) bool: with `free_neighbours`, the other boxes to free after the carriers
+    gap_new: jax.Array  # (B,) float32 in: each placed box's gap to the new box (<= 0: touching)
+
+
+def _free_sets(state: EnvState, corner: jax.Array, dims: jax.Array, env_config: EnvConfig,
+               config: PhysicsConfig) -> _FreeSets:
+    """The boxes a scene may simulate free: the movable carriers, then (`free_neighbours`) the others."""
+    lo = state.placed_corner.astype(jnp.float32)
+    new_lo = corner.astype(jnp.float32)
+    gap_new = _aabb_gap(new_lo, new_lo + dims.astype(jnp.float32), lo, lo + state.placed_dims.astype(jnp.float32))
+    direct = _direct_carriers(state, corner, dims, env_config)
+    carries, _ = _carrying(state, env_config)
+    carried = _may_move(_carrier_closure(direct, carries, env_config), state, env_config, config)
+    if config.free_neighbours:
+        valid = jnp.arange(env_config.num_boxes) < state.num_placed
+        on_carried = jnp.any(carries & carried[None, :], axis=1)  # resting on a movable carrier
+        extra = valid & ~carried & (on_carried | (gap_new <= config.neighbour_gap))
+    else:
+        extra = jnp.zeros_like(carried)
+    return _FreeSets(direct, carries, carried, extra, gap_new)
+
+
 def free_candidates(
     state: EnvState, corner: jax.Array, dims: jax.Array, env_config: EnvConfig, config: PhysicsConfig
 ) -> jax.Array:
-    """(B,) bool: the carriers that may move; solid ones (whole base on solid boxes) stay static."""
-    return _may_move(carriers(state, corner, dims, env_config), state, env_config, config)
+    """(B,) bool: the boxes that may move: the carriers (solid ones static with `solid_carriers_static`)
+    and, with `free_neighbours`, the boxes on them and beside the new box."""
+    sets = _free_sets(state, corner, dims, env_config, config)
+    return sets.carried | sets.extra
 
 
 def _top(score: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
@@ -348,7 +383,8 @@ def scene_boxes(state: EnvState, corner: jax.Array, dims: jax.Array, env_config:
     """The free and static boxes of the scene of a new box of oriented dims (3,) at corner (3,).
 
     Free: the highest carriers that may move (they move first when the new box pushes), at most
-    `max_free` - 1, ties by index. Static: the other boxes within `neighbour_gap` of the new box or any
+    `max_free` - 1, ties by index; with `free_neighbours`, then the boxes resting on those carriers and
+    those beside the new box, highest first, in the slots left. Static: the other boxes within `neighbour_gap` of the new box or any
     free carrier, at most `max_static`: with `static_new_box_first`, those carrying the new box or a
     free one, then the new box's neighbours by their gap to it, then the rest by their gap to the
     nearest free box; without, all by that nearest gap. Ties by index.
@@ -358,16 +394,14 @@ def scene_boxes(state: EnvState, corner: jax.Array, dims: jax.Array, env_config:
     lo = state.placed_corner.astype(jnp.float32)
     hi = lo + state.placed_dims.astype(jnp.float32)
 
-    direct = _direct_carriers(state, corner, dims, env_config)  # (B,) bool: carry the new box
-    carries, _ = _carrying(state, env_config)  # (B, B) bool: carries[i, j], j carries i
-    carried = _may_move(_carrier_closure(direct, carries, env_config), state, env_config, config)
-    free_score = jnp.where(carried, lo[:, 2] * num_boxes + jnp.arange(num_boxes), -jnp.inf)
+    sets = _free_sets(state, corner, dims, env_config, config)
+    direct, carries, gap_new = sets.direct, sets.carries, sets.gap_new
+    height_rank = lo[:, 2] * num_boxes + jnp.arange(num_boxes)  # < (height_limit + 1) * B
+    free_score = jnp.where(sets.carried, height_rank + (env_config.height_limit + 1) * num_boxes,
+                           jnp.where(sets.extra, height_rank, -jnp.inf))  # carriers before the extras
     free_used, free_pick = _top(free_score, config.max_free - 1)
     is_free = jnp.zeros((num_boxes,), bool).at[free_pick].max(free_used)
 
-    new_lo = corner.astype(jnp.float32)
-    new_hi = new_lo + dims.astype(jnp.float32)
-    gap_new = _aabb_gap(new_lo, new_hi, lo, hi)  # (B,)
     gap_free = _aabb_gap(lo[free_pick][:, None], hi[free_pick][:, None], lo[None], hi[None])  # (F-1, B)
     gap_free = jnp.where(free_used[:, None], gap_free, jnp.inf)
     gap = jnp.minimum(gap_new, jnp.min(gap_free, axis=0, initial=jnp.inf))
@@ -489,11 +523,8 @@ def scene_model(num_free: int, num_static: int, config: PhysicsConfig) -> tuple[
 
 def _box_inertia(half: jax.Array, mass: jax.Array) -> jax.Array:
     """(..., 3) half sizes (m), (...,) kg -> (..., 3) principal inertia of a solid box."""
-    squared = half**2
-    return mass[..., None] / 3.0 * jnp.stack(
-        [squared[..., 1] + squared[..., 2], squared[..., 0] + squared[..., 2], squared[..., 0] + squared[..., 1]],
-        axis=-1,
-    )
+    squared = half**2  # NumPy or JAX arrays alike (the C local reference runs no JAX)
+    return mass[..., None] / 3.0 * (squared[..., [1, 0, 0]] + squared[..., [2, 2, 1]])
 
 
 def _scene_model(model: mjx.Model, scene: Scene) -> mjx.Model:
@@ -814,14 +845,36 @@ def _fresh_flight(
 
     def one(nominal: Scene, pair_index, cell_index, draw_index):
         noise = jax.tree.map(lambda part: part[draw_index], cell_noise(key, pair_index, cell_index, num_draws, params))
-        scene = nominal.replace(
-            free_position=nominal.free_position.at[0].add(jnp.stack([noise.dx, noise.dy, jnp.zeros_like(noise.dx)])),
-            free_quaternion=nominal.free_quaternion.at[0].set(yaw_quaternion(noise.yaw)),
-        )
+        scene = _drawn(nominal, noise)
         zeros = jnp.zeros((6 * scene.free_half_size.shape[0],))
         return Flight(scene, _initial_qpos(scene), zeros, zeros, jnp.int32(0))
 
     return jax.vmap(one)(scenes, pair, cell, draw)
+
+
+def _drawn(nominal: Scene, noise: Noise) -> Scene:
+    """A noise-free scene with one draw (scalar dx, dy in, yaw rad) applied to its new box (free slot 0),
+    exactly as local_scene applies it."""
+    return nominal.replace(
+        free_position=nominal.free_position.at[0].add(jnp.stack([noise.dx, noise.dy, jnp.zeros_like(noise.dx)])),
+        free_quaternion=nominal.free_quaternion.at[0].set(yaw_quaternion(noise.yaw)),
+    )
+
+
+def drawn_scenes(key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array, pair: jax.Array,
+                 cell: jax.Array, env_config: EnvConfig, config: PhysicsConfig,
+                 params: PhysicsParams = PhysicsParams()) -> Scene:
+    """The scenes the MJX rollouts of (M,) (pair, flat cell) run under `Labeller.rollout_cells(key, ...)`:
+    a Scene of (M, K, F or S, ...) leaves with `max_free` free slots (a cell routed to a smaller tier
+    holds the same boxes; the extra slots are unused). For `local_reference_stability`."""
+    params = jax.tree.map(jnp.float32, params)
+    nominal = _cell_scenes(states, dims, masses, pair, cell, env_config, config)
+
+    def one(scene: Scene, pair_index, cell_index):
+        noise = cell_noise(key, pair_index, cell_index, config.num_draws, params)  # (K,) each
+        return jax.vmap(lambda draw: _drawn(scene, draw))(noise)
+
+    return jax.vmap(one)(nominal, pair, cell)
 
 
 @functools.lru_cache(maxsize=32)
@@ -1239,11 +1292,51 @@ def reference_stability(
             data.qpos[:] = qpos
             for _ in range(config.num_steps):
                 mujoco.mj_step(model, data)
-            final = data.qpos.reshape(-1, 7)
-            start = qpos.reshape(-1, 7)
-            moved = np.linalg.norm(final[:, :3] - start[:, :3], axis=-1) / INCH
-            dot = np.abs(np.sum(final[:, 3:] * start[:, 3:], axis=-1)) / np.linalg.norm(final[:, 3:], axis=-1)
-            turned = np.rad2deg(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
-            ok = (moved < config.move_threshold) & (turned < config.turn_threshold) & np.all(np.isfinite(final), -1)
-            stable[m, k] = bool(np.all(ok))
+            stable[m, k] = bool(np.all(_within_thresholds(qpos, data.qpos, config)))
+    return stable
+
+
+def _within_thresholds(start: np.ndarray, final: np.ndarray, config: PhysicsConfig) -> np.ndarray:
+    """(n,) bool per free body of C qpos (7n,) (SI): moved less than `move_threshold` and turned less
+    than `turn_threshold` from start, and finite (NumPy: the reference's workers run no JAX)."""
+    start, final = start.reshape(-1, 7), final.reshape(-1, 7)
+    moved = np.linalg.norm(final[:, :3] - start[:, :3], axis=-1) / INCH
+    dot = np.abs(np.sum(final[:, 3:] * start[:, 3:], axis=-1)) / np.linalg.norm(final[:, 3:], axis=-1)
+    turned = np.rad2deg(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
+    return (moved < config.move_threshold) & (turned < config.turn_threshold) & np.all(np.isfinite(final), -1)
+
+
+def local_reference_stability(scenes: Scene, config: PhysicsConfig) -> np.ndarray:
+    """C MuJoCo on the MJX rollouts' own scenes: (R,) bool stable for a Scene of (R, F or S, ...) NumPy
+    leaves (`drawn_scenes`, flattened), judged as the MJX rollouts judge (active free boxes only).
+
+    The same boxes, free or fixed, as MJX simulates, in `scene_xml`'s model with `_scene_model`'s fields
+    set: against `reference_stability` (every placed box free) it tells what the local scene leaves out
+    from where the two engines part on one scene. Whole-length rollouts (no early exit).
+    """
+    num_free, num_static = scenes.free_half_size.shape[1], scenes.static_half_size.shape[1]
+    model = mujoco.MjModel.from_xml_string(scene_xml(num_free, num_static, config))
+    data = mujoco.MjData(model)
+    stable = np.zeros(scenes.free_half_size.shape[0], bool)
+    for r in range(len(stable)):
+        scene = jax.tree.map(lambda leaf: np.asarray(leaf[r], np.float64), scenes)
+        free_half, mass = scene.free_half_size * INCH, scene.free_mass
+        inertia = _box_inertia(free_half, mass)
+        model.geom_size[1:] = np.concatenate([scene.static_half_size * INCH, free_half])
+        model.geom_pos[1 : 1 + num_static] = scene.static_position * INCH
+        model.geom_quat[1 : 1 + num_static] = scene.static_quaternion
+        model.geom_rbound[1:] = np.linalg.norm(model.geom_size[1:], axis=-1)
+        model.geom_aabb[1:, 3:] = model.geom_size[1:]  # C's mid-phase reads these (MJX does not)
+        model.body_mass[1:] = mass
+        model.body_inertia[1:] = inertia
+        # The constants C derives from those: the bodies' bounding volumes (bvh_aabb), and the
+        # invweights, which for free boxes come out as `_scene_model` sets them ([1/m, mean(1/I)]).
+        mujoco.mj_setConst(model, data)
+        qpos = np.concatenate([scene.free_position * INCH, scene.free_quaternion], axis=-1).reshape(-1)
+        mujoco.mj_resetData(model, data)
+        data.qpos[:] = qpos
+        for _ in range(config.num_steps):
+            mujoco.mj_step(model, data)
+        active = scene.free_index > -2
+        stable[r] = bool(np.all(_within_thresholds(qpos, data.qpos, config) | ~active))
     return stable

@@ -428,6 +428,27 @@ def test_labels_match_the_c_reference_under_the_same_draws(labeller, tower, towe
     assert compared >= 100 and on_edge >= 10
 
 
+def test_c_on_the_labellers_own_scenes_gives_its_rollouts_verdicts(labeller, tower, tower_labels):
+    # C MuJoCo on the very scenes MJX rolls out (the same free carriers, the statics fixed, the same
+    # draws): the two engines alone, without what the local scene leaves out.
+    cells = np.argwhere(np.asarray(tower_labels.simulated[0]))
+    flat = jnp.asarray(cells[:, 0] * ENV.pallet_width + cells[:, 1], jnp.int32)
+    pair = jnp.zeros(len(cells), jnp.int32)
+    states, dims, masses = stack([tower]), jnp.asarray([BRICK_DIMS]), jnp.asarray([BRICK_MASS], jnp.float32)
+    in_mjx = labeller.rollout_cells(KEY, states, dims, masses, np.asarray(pair), np.asarray(flat))
+    np.testing.assert_array_equal(in_mjx.mean(axis=1), np.asarray(tower_labels.probability[0])[cells[:, 0], cells[:, 1]])
+    scenes = physics.drawn_scenes(KEY, states, dims, masses, pair, flat, ENV, CONFIG, NOISY)
+    noise = labeller_noise(KEY, 0, cells)
+    new_box = np.asarray(scenes.free_position)[:, :, 0]  # (M, K, 3) in: the new box's centre per draw
+    np.testing.assert_allclose(new_box[..., 0], cells[:, :1] + BRICK_DIMS[0] / 2 + noise.dx, atol=1e-5)
+    np.testing.assert_allclose(new_box[..., 1], cells[:, 1:] + BRICK_DIMS[1] / 2 + noise.dy, atol=1e-5)
+    rows = jax.tree.map(lambda leaf: np.asarray(leaf).reshape((-1,) + leaf.shape[2:]), scenes)
+    in_c = physics.local_reference_stability(rows, CONFIG).reshape(in_mjx.shape)
+    clear = ~knife_edge(tower.heightmap, BRICK_DIMS, cells)
+    np.testing.assert_array_equal(in_c[clear], in_mjx[clear])
+    assert 0 < in_c[clear].mean() < 1, "the scene needs stable and unstable cells off the edge"
+
+
 def test_same_key_same_labels_and_other_keys_other_draws(labeller, tower, tower_labels):
     again = label_one(labeller, KEY, tower)
     for field in ("probability", "hard", "simulated"):
@@ -947,6 +968,31 @@ def test_static_cap_keeps_supports_then_the_new_box_neighbours():
     assert kept(3, False) == [side, foot, beside]
     with pytest.raises(ValueError, match="static_new_box_first must be True or False"):
         PhysicsConfig(static_new_box_first=1)
+
+
+def test_free_neighbours_frees_the_boxes_on_the_carriers_and_beside_the_new_box_after_the_carriers():
+    """A cube placed on a brick's overhang: the brick carries it; a cube resting on the brick 2 in away
+    (ballast: it holds the brick down) and a cube on the floor touching the new one at an edge. By
+    default both are static neighbours; with `free_neighbours` they are freed too, after the carrier
+    and highest first, in the free slots there are."""
+    state = build((BRICK, 0, 0, BRICK_MASS), (CUBE, 0, 0, TOWER_MASS), (CUBE, 10, 8, TOWER_MASS))
+    brick, ballast, beside = 0, 1, 2
+    corner, dims = jnp.asarray([8, 2, 6]), jnp.asarray(CUBE_DIMS)
+
+    def scene(max_free, free_neighbours):
+        config = PhysicsConfig(max_free=max_free, free_tiers=(), free_neighbours=free_neighbours)
+        boxes = physics.scene_boxes(state, corner, dims, ENV, config)
+        np.testing.assert_array_equal(np.asarray(boxes.gap_new)[:3], [0.0, 2.0, 0.0])
+        candidates = np.flatnonzero(np.asarray(physics.free_candidates(state, corner, dims, ENV, config)))
+        free = [int(i) for i in boxes.free_pick[boxes.free_used]]
+        return candidates.tolist(), free, [int(i) for i in boxes.static_pick[boxes.static_active]]
+
+    assert scene(4, False) == ([brick], [brick], [beside, ballast])  # the new box's neighbour first
+    assert scene(4, True) == ([brick, ballast, beside], [brick, ballast, beside], [])
+    assert scene(3, True) == ([brick, ballast, beside], [brick, ballast], [beside])
+    assert scene(2, True) == ([brick, ballast, beside], [brick], [beside, ballast])
+    with pytest.raises(ValueError, match="free_neighbours must be True or False"):
+        PhysicsConfig(free_neighbours="yes")
 
 
 def test_static_cap_ranks_the_new_box_neighbours_by_their_gap_to_it():
