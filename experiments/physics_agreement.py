@@ -15,7 +15,11 @@ uses fresh draws (the noise floor). Reported:
       cells where the reference is confident (P <= 0.1 or >= 0.9);
   (c) C vs C with different draws: the same figures, the floor any labeller can reach;
   (d) the paper's support rule and the centre-of-mass rule against the reference, single-draw and
-      denoised (P >= 0.5 over K draws): IoU of the stable class, precision, recall, false-stable rate.
+      denoised (P >= 0.5 over K draws): IoU of the stable class, precision, recall, false-stable rate;
+  (e) with `--local-reference`: C on MJX's own scenes (`physics.local_reference_stability`, the same
+      free and fixed boxes and draws), against MJX (the engines' part of (b)) and against the
+      all-free reference (the part of (b) that comes from what the local scene fixes or leaves out),
+      overall and by group.
 
     python experiments/physics_agreement.py --out experiments/results/physics_agreement.json
     python experiments/physics_agreement.py --variant free4:max_free=4,free_tiers=1+2 --variant nocap:contacts_per_free_body=0
@@ -297,6 +301,9 @@ def main(argv=None) -> int:
     parser.add_argument("--only", nargs="+", default=None, metavar="PLANNER@FILL",
                         help="simulate only the sampled cells of these groups (dbl@30, ...): the same cells as the "
                              "whole sample, each one's probabilities in the report; not for --pool")
+    parser.add_argument("--local-reference", action="store_true",
+                        help="(e): C on MJX's own scenes too (the same free and fixed boxes, the same draws), "
+                             "to split MJX vs the reference into the engines' part and the local scene's")
     parser.add_argument("--out", default=None)
     parser.add_argument("--pool", nargs="+", default=None, metavar="REPORT",
                         help="pool these reports (disjoint samples) into --out; runs no physics")
@@ -409,6 +416,19 @@ def main(argv=None) -> int:
 
     knife = np.abs(slack[pair, x, y]) < 1e-4
     sim = ~is_shortcut
+    local_same, local_seconds = None, None
+    if args.local_reference:  # (e) C on the simulated cells' MJX scenes, one task per cell (K rollouts)
+        rows = np.nonzero(sim)[0]
+        scenes = jax.tree.map(np.asarray, physics.drawn_scenes(
+            run_key, states, dims, masses, jnp.asarray(pair[rows]), jnp.asarray(cell[rows]), env_config, config, params))
+        start = time.perf_counter()
+        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+            chunks = pool.starmap(physics.local_reference_stability,
+                                  [(jax.tree.map(lambda leaf: leaf[i], scenes), config) for i in range(len(rows))])
+        local_seconds = time.perf_counter() - start
+        local_same = np.zeros_like(mjx_stable)
+        if len(rows):
+            local_same[rows] = np.stack(chunks)
     p_mjx, p_ref, p_fresh = mjx_stable.mean(1), ref_same.mean(1), ref_fresh.mean(1)
     report = {
         "device": device.device_kind, "jax": jax.__version__, "physics_config": dataclasses.asdict(config),
@@ -441,6 +461,15 @@ def main(argv=None) -> int:
         "d_masks": {},
         "by_source": {},
     }
+    if local_same is not None:
+        p_local = local_same.mean(1)
+        report["e_local_reference"] = {
+            "seconds": local_seconds,
+            "mjx_vs_local": {"per_draw_agreement": float(np.mean(mjx_stable[sim] == local_same[sim])),
+                             **probability_agreement(p_mjx[sim], p_local[sim])},
+            "local_vs_reference": {"per_draw_agreement": float(np.mean(local_same[sim] == ref_same[sim])),
+                                   **probability_agreement(p_local[sim], p_ref[sim])},
+        }
     # (d): all sampled cells; 'labeller' is what Labeller.label returns (shortcut cells 1). The cells
     # are a stratified sample (per pair, `--cells` simulated and `--shortcut-cells` of each shortcut
     # kind): "vs_denoised" counts each sampled cell once, "vs_denoised_weighted" weights it by the
@@ -486,6 +515,11 @@ def main(argv=None) -> int:
                 report["by_source"][group] = {
                     "cells": int(rows.sum()), "reference_stable": float(p_ref[rows].mean()),
                     **probability_agreement(p_mjx[rows], p_ref[rows])}
+                if local_same is not None:  # (e) by group: the engines' part, the local scene's part
+                    report["by_source"][group]["mean_abs_dp_mjx_vs_local"] = float(
+                        np.mean(np.abs(p_mjx[rows] - local_same[rows].mean(1))))
+                    report["by_source"][group]["mean_abs_dp_local_vs_reference"] = float(
+                        np.mean(np.abs(local_same[rows].mean(1) - p_ref[rows])))
                 for variant, (_, stable, _) in variants.items():
                     report["variants"][variant].setdefault("by_source", {})[group] = probability_agreement(
                         stable[rows].mean(1), p_ref[rows])
@@ -505,6 +539,11 @@ def main(argv=None) -> int:
               f"false-stable {w['false_stable_rate']:.3f}")
     for name, shortcut_report in report["shortcut_cells"].items():
         print(f"shortcut {name}: {shortcut_report}")
+    if local_same is not None:
+        e = report["e_local_reference"]
+        print(f"(e) C on MJX's scenes ({e['seconds']:.0f} s): vs MJX mean |dP| {e['mjx_vs_local']['mean_abs_dp']:.4f} "
+              f"({100 * e['mjx_vs_local']['per_draw_agreement']:.2f} % of draws), vs the all-free reference "
+              f"{e['local_vs_reference']['mean_abs_dp']:.4f} ({100 * e['local_vs_reference']['per_draw_agreement']:.2f} %)")
     for name, variant in report["variants"].items():
         print(f"variant {name} {variant['overrides']}: MJX {variant['mjx_seconds']:.1f} s (default "
               f"{mjx_seconds:.1f} s); same draws off knife edge {100 * variant['a_same_draws']['off_knife_edge']:.2f} %, "

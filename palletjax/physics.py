@@ -523,8 +523,12 @@ def scene_model(num_free: int, num_static: int, config: PhysicsConfig) -> tuple[
 
 def _box_inertia(half: jax.Array, mass: jax.Array) -> jax.Array:
     """(..., 3) half sizes (m), (...,) kg -> (..., 3) principal inertia of a solid box."""
-    squared = half**2  # NumPy or JAX arrays alike (the C local reference runs no JAX)
-    return mass[..., None] / 3.0 * (squared[..., [1, 0, 0]] + squared[..., [2, 2, 1]])
+    xp = np if isinstance(half, np.ndarray) else jnp  # the C local reference runs no JAX
+    squared = half**2
+    return mass[..., None] / 3.0 * xp.stack(
+        [squared[..., 1] + squared[..., 2], squared[..., 0] + squared[..., 2], squared[..., 0] + squared[..., 1]],
+        axis=-1,
+    )
 
 
 def _scene_model(model: mjx.Model, scene: Scene) -> mjx.Model:
