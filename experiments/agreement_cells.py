@@ -60,8 +60,9 @@ def config_of_report(report: dict) -> physics.PhysicsConfig:
 
 def scene_statics(state, dims: np.ndarray, x: int, y: int, env_config: EnvConfig,
                   config: physics.PhysicsConfig) -> dict:
-    """The default scene of one cell: its free bodies, static candidates and the statics kept, and the
-    gaps (in) from the new box to the candidates the `max_static` cap drops (0: one it touches)."""
+    """The default scene of one cell: its free bodies, static candidates, the statics kept and how many
+    of those rest on a free box (held fixed in the air), and the gaps (in) from the new box to the
+    candidates the `max_static` cap drops (0: one it touches)."""
     dims = jnp.asarray(dims, jnp.int32)
     resting = jnp.max(jax.lax.dynamic_slice(state.heightmap, (x, y), (int(dims[0]), int(dims[1]))))
     corner = jnp.asarray([x, y, resting], jnp.int32)
@@ -70,8 +71,12 @@ def scene_statics(state, dims: np.ndarray, x: int, y: int, env_config: EnvConfig
     kept = np.zeros(env_config.num_boxes, bool)
     kept[np.asarray(boxes.static_pick)[np.asarray(boxes.static_active)]] = True
     candidate = np.asarray(boxes.static_candidate)
-    return {"free_bodies": int(np.asarray(boxes.free_used).sum()) + 1, "static_candidates": int(candidate.sum()),
-            "statics_kept": int(kept.sum()),
+    free = np.zeros(env_config.num_boxes, bool)
+    free[np.asarray(boxes.free_pick)[np.asarray(boxes.free_used)]] = True
+    carries, _ = physics._carrying(state, env_config)  # carries[i, j]: j carries i
+    on_free = np.asarray(jnp.any(carries & jnp.asarray(free)[None, :], axis=1)) & ~free
+    return {"free_bodies": int(free.sum()) + 1, "static_candidates": int(candidate.sum()),
+            "statics_kept": int(kept.sum()), "static_on_a_free_box": int((on_free & kept).sum()),
             "dropped_gaps_to_new_box": sorted(float(g) for g in gap_new[candidate & ~kept])}
 
 

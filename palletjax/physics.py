@@ -339,11 +339,12 @@ def _free_sets(state: EnvState, corner: jax.Array, dims: jax.Array, env_config: 
     gap_new = _aabb_gap(new_lo, new_lo + dims.astype(jnp.float32), lo, lo + state.placed_dims.astype(jnp.float32))
     direct = _direct_carriers(state, corner, dims, env_config)
     carries, _ = _carrying(state, env_config)
-    carried = _may_move(_carrier_closure(direct, carries, env_config), state, env_config, config)
-    if config.free_neighbours:
+    closure = _carrier_closure(direct, carries, env_config)
+    carried = _may_move(closure, state, env_config, config)
+    if config.free_neighbours:  # never a carrier: solid ones stay static with `solid_carriers_static`
         valid = jnp.arange(env_config.num_boxes) < state.num_placed
         on_carried = jnp.any(carries & carried[None, :], axis=1)  # resting on a movable carrier
-        extra = valid & ~carried & (on_carried | (gap_new <= config.neighbour_gap))
+        extra = valid & ~closure & (on_carried | (gap_new <= config.neighbour_gap))
     else:
         extra = jnp.zeros_like(carried)
     return _FreeSets(direct, carries, carried, extra, gap_new)
@@ -383,8 +384,8 @@ def scene_boxes(state: EnvState, corner: jax.Array, dims: jax.Array, env_config:
     """The free and static boxes of the scene of a new box of oriented dims (3,) at corner (3,).
 
     Free: the highest carriers that may move (they move first when the new box pushes), at most
-    `max_free` - 1, ties by index; with `free_neighbours`, then the boxes resting on those carriers and
-    those beside the new box, highest first, in the slots left. Static: the other boxes within `neighbour_gap` of the new box or any
+    `max_free` - 1, ties by index; with `free_neighbours`, then the boxes resting on those carriers
+    and those beside the new box, highest first, in the slots left. Static: the other boxes within `neighbour_gap` of the new box or any
     free carrier, at most `max_static`: with `static_new_box_first`, those carrying the new box or a
     free one, then the new box's neighbours by their gap to it, then the rest by their gap to the
     nearest free box; without, all by that nearest gap. Ties by index.
@@ -870,8 +871,10 @@ def drawn_scenes(key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.
                  params: PhysicsParams = PhysicsParams()) -> Scene:
     """The scenes the MJX rollouts of (M,) (pair, flat cell) run under `Labeller.rollout_cells(key, ...)`:
     a Scene of (M, K, F or S, ...) leaves with `max_free` free slots (a cell routed to a smaller tier
-    holds the same boxes; the extra slots are unused). For `local_reference_stability`."""
+    holds the same boxes; the extra slots are unused). For `local_reference_stability`. Built outside
+    the labeller's jitted programs, so its floats may differ from theirs in the last place."""
     params = jax.tree.map(jnp.float32, params)
+    dims, masses = jnp.asarray(dims, jnp.int32), jnp.asarray(masses, jnp.float32)  # as rollout_cells casts
     nominal = _cell_scenes(states, dims, masses, pair, cell, env_config, config)
 
     def one(scene: Scene, pair_index, cell_index):
@@ -907,7 +910,8 @@ def _merge(flight: Flight, fresh: Flight, refill: jax.Array) -> Flight:
 
 
 def _free_needed(state: EnvState, dims: jax.Array, cell: jax.Array, env_config: EnvConfig, config: PhysicsConfig):
-    """() int32: free bodies the scene of a flat cell needs (the new box and its movable carriers)."""
+    """() int32: free bodies the scene of a flat cell needs (the new box, its movable carriers and, with
+    `free_neighbours`, the boxes freed after them)."""
     corner = _cell_corner(state, dims, cell, env_config)
     return 1 + jnp.sum(free_candidates(state, corner, dims, env_config, config)).astype(jnp.int32)
 
@@ -1329,13 +1333,13 @@ def local_reference_stability(scenes: Scene, config: PhysicsConfig) -> np.ndarra
         model.geom_size[1:] = np.concatenate([scene.static_half_size * INCH, free_half])
         model.geom_pos[1 : 1 + num_static] = scene.static_position * INCH
         model.geom_quat[1 : 1 + num_static] = scene.static_quaternion
-        model.geom_rbound[1:] = np.linalg.norm(model.geom_size[1:], axis=-1)
-        model.geom_aabb[1:, 3:] = model.geom_size[1:]  # C's mid-phase reads these (MJX does not)
         model.body_mass[1:] = mass
         model.body_inertia[1:] = inertia
-        # The constants C derives from those: the bodies' bounding volumes (bvh_aabb), and the
-        # invweights, which for free boxes come out as `_scene_model` sets them ([1/m, mean(1/I)]).
+        # The constants C derives from those: the geoms' bounds (rbound, aabb, bvh_aabb), and the
+        # invweights, which for free boxes come out as `_scene_model` sets them ([1/m, mean(1/I)]);
+        # mj_setConst leaves the solver's mean inertia (the mean of diag M at rest) to be set here.
         mujoco.mj_setConst(model, data)
+        model.stat.meaninertia = float(np.sum(3.0 * mass + inertia.sum(-1)) / (6 * num_free))
         qpos = np.concatenate([scene.free_position * INCH, scene.free_quaternion], axis=-1).reshape(-1)
         mujoco.mj_resetData(model, data)
         data.qpos[:] = qpos

@@ -979,8 +979,9 @@ def test_free_neighbours_frees_the_boxes_on_the_carriers_and_beside_the_new_box_
     brick, ballast, beside = 0, 1, 2
     corner, dims = jnp.asarray([8, 2, 6]), jnp.asarray(CUBE_DIMS)
 
-    def scene(max_free, free_neighbours):
-        config = PhysicsConfig(max_free=max_free, free_tiers=(), free_neighbours=free_neighbours)
+    def scene(max_free, free_neighbours, solid_static=False):
+        config = PhysicsConfig(max_free=max_free, free_tiers=(), free_neighbours=free_neighbours,
+                               solid_carriers_static=solid_static)
         boxes = physics.scene_boxes(state, corner, dims, ENV, config)
         np.testing.assert_array_equal(np.asarray(boxes.gap_new)[:3], [0.0, 2.0, 0.0])
         candidates = np.flatnonzero(np.asarray(physics.free_candidates(state, corner, dims, ENV, config)))
@@ -991,6 +992,9 @@ def test_free_neighbours_frees_the_boxes_on_the_carriers_and_beside_the_new_box_
     assert scene(4, True) == ([brick, ballast, beside], [brick, ballast, beside], [])
     assert scene(3, True) == ([brick, ballast, beside], [brick, ballast], [beside])
     assert scene(2, True) == ([brick, ballast, beside], [brick], [beside, ballast])
+    # A solid carrier (the brick, on the floor) kept static is not freed as a neighbour; nothing rests
+    # on a free carrier then, and the ballast, 2 in from the new box, is no neighbour of it.
+    assert scene(4, True, solid_static=True) == ([beside], [beside], [brick])
     with pytest.raises(ValueError, match="free_neighbours must be True or False"):
         PhysicsConfig(free_neighbours="yes")
 
