@@ -172,6 +172,7 @@ class PhysicsConfig:
 RAN_BEFORE_FIELD = {
     "early_exit": False,  # every rollout ran its whole settle time
     "static_new_box_first": False,  # statics nearest to any free body first, ties by index
+    "free_neighbours": False,  # only carriers free (today's default too)
 }
 
 
