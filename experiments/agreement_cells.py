@@ -153,11 +153,8 @@ def main(argv=None) -> int:
             reference[pair == p] = stable
         reference_seconds = time.perf_counter() - start
         # C on MJX's own scenes (the same free and fixed boxes, the same draws): the engines alone.
-        scenes = jax.tree.map(np.asarray, physics.drawn_scenes(run_key, states, dims, masses, jnp.asarray(pair),
-                                                               jnp.asarray(cell), env_config, config, params))
-        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-            local = np.stack(pool.starmap(physics.local_reference_stability,
-                                          [(jax.tree.map(lambda leaf: leaf[i], scenes), config) for i in range(len(cells))]))
+        local = physics_agreement.local_reference(run_key, states, dims, masses, pair, cell, env_config, config,
+                                                  params, args.workers)
         results[name] = {"overrides": overrides, "mjx_seconds": mjx_seconds, "reference_seconds": reference_seconds,
                          "mjx": mjx, "reference": reference, "local_reference": local}
         print(f"{name} {overrides}: MJX {mjx_seconds:.0f} s, C {reference_seconds:.0f} s", flush=True)

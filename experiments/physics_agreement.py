@@ -88,6 +88,19 @@ def _reference_task(task):
     return physics.reference_stability(*task)
 
 
+def local_reference(run_key, states, dims, masses, pair: np.ndarray, cell: np.ndarray, env_config: EnvConfig,
+                    config: physics.PhysicsConfig, params: physics.PhysicsParams, workers: int) -> np.ndarray:
+    """(M, K) bool: C on the MJX scenes of (M,) (pair, flat cell) under run_key's draws
+    (`physics.drawn_scenes`, `physics.local_reference_stability`), one pool task per cell."""
+    if not len(pair):
+        return np.zeros((0, config.num_draws), bool)
+    scenes = jax.tree.map(np.asarray, physics.drawn_scenes(
+        run_key, states, dims, masses, jnp.asarray(pair), jnp.asarray(cell), env_config, config, params))
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        return np.stack(pool.starmap(physics.local_reference_stability,
+                                     [(jax.tree.map(lambda leaf: leaf[i], scenes), config) for i in range(len(pair))]))
+
+
 def classification(predicted: np.ndarray, truth: np.ndarray, weight: np.ndarray | None = None) -> dict:
     """Stable-class IoU, precision, recall and false-stable rate (predicted stable, truly unstable).
 
@@ -419,16 +432,11 @@ def main(argv=None) -> int:
     local_same, local_seconds = None, None
     if args.local_reference:  # (e) C on the simulated cells' MJX scenes, one task per cell (K rollouts)
         rows = np.nonzero(sim)[0]
-        scenes = jax.tree.map(np.asarray, physics.drawn_scenes(
-            run_key, states, dims, masses, jnp.asarray(pair[rows]), jnp.asarray(cell[rows]), env_config, config, params))
         start = time.perf_counter()
-        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-            chunks = pool.starmap(physics.local_reference_stability,
-                                  [(jax.tree.map(lambda leaf: leaf[i], scenes), config) for i in range(len(rows))])
-        local_seconds = time.perf_counter() - start
         local_same = np.zeros_like(mjx_stable)
-        if len(rows):
-            local_same[rows] = np.stack(chunks)
+        local_same[rows] = local_reference(run_key, states, dims, masses, pair[rows], cell[rows], env_config,
+                                           config, params, args.workers)
+        local_seconds = time.perf_counter() - start
     p_mjx, p_ref, p_fresh = mjx_stable.mean(1), ref_same.mean(1), ref_fresh.mean(1)
     report = {
         "device": device.device_kind, "jax": jax.__version__, "physics_config": dataclasses.asdict(config),

@@ -386,8 +386,8 @@ def scene_boxes(state: EnvState, corner: jax.Array, dims: jax.Array, env_config:
 
     Free: the highest carriers that may move (they move first when the new box pushes), at most
     `max_free` - 1, ties by index; with `free_neighbours`, then the boxes resting on those carriers
-    and those beside the new box, highest first, in the slots left. Static: the other boxes within `neighbour_gap` of the new box or any
-    free carrier, at most `max_static`: with `static_new_box_first`, those carrying the new box or a
+    and those beside the new box, highest first, in the slots left. Static: the other boxes within
+    `neighbour_gap` of the new box or any free carrier, at most `max_static`: with `static_new_box_first`, those carrying the new box or a
     free one, then the new box's neighbours by their gap to it, then the rest by their gap to the
     nearest free box; without, all by that nearest gap. Ties by index.
     """
@@ -604,8 +604,9 @@ def _at_rest(scene: Scene, qvel: jax.Array, config: PhysicsConfig) -> jax.Array:
 
 
 def _initial_qpos(scene: Scene) -> jax.Array:
-    """(7F,) MuJoCo qpos of a scene's free boxes (SI)."""
-    return jnp.concatenate([scene.free_position * INCH, scene.free_quaternion], axis=-1).reshape(-1)
+    """(7F,) MuJoCo qpos of a scene's free boxes (SI); NumPy leaves give NumPy (the C local reference)."""
+    xp = np if isinstance(scene.free_position, np.ndarray) else jnp
+    return xp.concatenate([scene.free_position * INCH, scene.free_quaternion], axis=-1).reshape(-1)
 
 
 def simulate(scene: Scene, config: PhysicsConfig) -> Rollout:
@@ -1341,11 +1342,10 @@ def local_reference_stability(scenes: Scene, config: PhysicsConfig) -> np.ndarra
         # mj_setConst leaves the solver's mean inertia (the mean of diag M at rest) to be set here.
         mujoco.mj_setConst(model, data)
         model.stat.meaninertia = float(np.sum(3.0 * mass + inertia.sum(-1)) / (6 * num_free))
-        qpos = np.concatenate([scene.free_position * INCH, scene.free_quaternion], axis=-1).reshape(-1)
+        qpos = _initial_qpos(scene)
         mujoco.mj_resetData(model, data)
         data.qpos[:] = qpos
         for _ in range(config.num_steps):
             mujoco.mj_step(model, data)
-        active = scene.free_index > -2
-        stable[r] = bool(np.all(_within_thresholds(qpos, data.qpos, config) | ~active))
+        stable[r] = bool(np.all(_within_thresholds(qpos, data.qpos, config) | ~scene.free_active))
     return stable
