@@ -74,6 +74,8 @@ def scene_statics(state, dims: np.ndarray, x: int, y: int, env_config: EnvConfig
     free = np.zeros(env_config.num_boxes, bool)
     free[np.asarray(boxes.free_pick)[np.asarray(boxes.free_used)]] = True
     carries, _ = physics._carrying(state, env_config)  # carries[i, j]: j carries i
+    # On a box the scene frees after the `max_free` cap: not `_free_sets`' on_carried, which looks at
+    # every movable carrier before the cap (and only exists with free_neighbours).
     on_free = np.asarray(jnp.any(carries & jnp.asarray(free)[None, :], axis=1)) & ~free
     return {"free_bodies": int(free.sum()) + 1, "static_candidates": int(candidate.sum()),
             "statics_kept": int(kept.sum()), "static_on_a_free_box": int((on_free & kept).sum()),

@@ -894,9 +894,12 @@ def _advance_program(config: PhysicsConfig, sharding: jax.sharding.NamedSharding
 
 
 def _compiled_advance(config: PhysicsConfig, sharding: jax.sharding.NamedSharding):
-    """`_advance_program` of config with the draws, chunk, threshold and shortcut fields normalised."""
+    """`_advance_program` of config with the draws, chunk, threshold, shortcut and scene-selection fields
+    normalised (the selection decides which boxes fill a scene's slots, not the program that rolls it out)."""
     unread = {"num_draws": 1, "max_rollouts_per_call": 1, "hard_threshold": 0.5, "skip_floor": False,
-              "skip_solid": False, "skip_toppling": False, "decide_margin": 0.0, "decide_ring": 0}
+              "skip_solid": False, "skip_toppling": False, "decide_margin": 0.0, "decide_ring": 0,
+              "free_neighbours": False, "static_new_box_first": True, "solid_carriers_static": False,
+              "neighbour_gap": 1.0}
     return _advance_program(dataclasses.replace(config, **unread), sharding)
 
 

@@ -755,6 +755,19 @@ def test_scene_tiers_label_as_one_scene_size_does():
     assert expected.any() and not expected.all()
 
 
+def test_labellers_that_differ_only_in_scene_selection_share_the_rollout_programs():
+    """The rollouts read the filled scene, not the rules that chose its boxes: switching the selection
+    (free neighbours, the static ranking, solid carriers, the gap) or the draws reuses the compiled
+    segments; a field the rollouts read (the friction) does not."""
+    base = PhysicsConfig(max_free=2, max_static=1, free_tiers=(), settle_time=0.3)
+    programs = physics.Labeller(ENV, base, NOISY)._advance
+    for change in ({"free_neighbours": True}, {"static_new_box_first": False}, {"solid_carriers_static": True},
+                   {"neighbour_gap": 2.0}, {"num_draws": 4, "skip_floor": False}):
+        other = physics.Labeller(ENV, dataclasses.replace(base, **change), NOISY)._advance
+        assert other[2] is programs[2], change
+    assert physics.Labeller(ENV, dataclasses.replace(base, friction=0.8), NOISY)._advance[2] is not programs[2]
+
+
 def test_a_new_number_of_pairs_reuses_the_compiled_labeller():
     """Pair counts are padded to a power of two: 3 and then 4 pairs share one compilation of the plan
     and the rollouts, and a (pair, cell) gets the same draws and verdict in either batch. 5 pairs (the
