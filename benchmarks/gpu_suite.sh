@@ -8,7 +8,7 @@
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh labeling      # issue 3: throughput at 30 boxes placed,
 #       early exit and whole length, K = 1 and 8, end to end, the C pool (~8 min: the first streamed call
 #       compiled for 152 s on an H200); labeling10 and labeling50 the same at 10 and 50 boxes;
-#       labeling-free-neighbours: 30 boxes with PhysicsConfig.free_neighbours (no C pool)
+#       labeling-carriers-only: 30 boxes with PhysicsConfig.free_neighbours off, the default before (no C pool)
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh agreement     # issue 3: agreement, early exit and
 #       whole-length rollouts against the same C draws, ~6 min
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh mask-train    # issue 4: the mask's training data, ~9 min
@@ -41,10 +41,10 @@ for part in "$@"; do
       level=${part#labeling}; level=${level:-30}
       timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels "$level" --pairs 96 --chunks 32768 \
         --draws 1 8 --batches 2 --compare-whole-length --out "$out/labeling${level}_$card.json" 2>&1 | quiet | tail -10 ;;
-    labeling-free-neighbours)  # 30 boxes with PhysicsConfig.free_neighbours, early exit only, no C pool
+    labeling-carriers-only)  # 30 boxes with free_neighbours off (the default before), early exit only, no C pool
       timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 96 --chunks 32768 \
-        --draws 1 8 --batches 2 --free-neighbours --skip-reference \
-        --out "$out/labeling30_free_neighbours_$card.json" 2>&1 | quiet | tail -10 ;;
+        --draws 1 8 --batches 2 --carriers-only --skip-reference \
+        --out "$out/labeling30_carriers_only_$card.json" 2>&1 | quiet | tail -10 ;;
     agreement)
       timeout 560 python3 experiments/physics_agreement.py --episodes 16 --cells 10 --shortcut-cells 2 \
         --draws 16 --variant whole:early_exit=false \
@@ -76,6 +76,6 @@ for part in "$@"; do
       timeout 280 python3 benchmarks/env_throughput.py --out "$out/env_throughput_$card.json" 2>&1 | quiet | tail -10
       timeout 280 python3 benchmarks/mask_model.py --out "$out/mask_model_$card.json" 2>&1 | quiet | tail -16 ;;
     *)
-      echo "unknown part $part (early-exit, labeling, labeling10, labeling50, labeling-free-neighbours, agreement, mask-train, mask-eval, relabel, scaling, env)" >&2; exit 2 ;;
+      echo "unknown part $part (early-exit, labeling, labeling10, labeling50, labeling-carriers-only, agreement, mask-train, mask-eval, relabel, scaling, env)" >&2; exit 2 ;;
   esac
 done

@@ -113,8 +113,8 @@ def main(argv=None) -> int:
     parser.add_argument("--settle-time", type=float, default=physics.PhysicsConfig.settle_time)
     parser.add_argument("--contacts-per-free-body", type=int, default=physics.PhysicsConfig.contacts_per_free_body,
                         help="MJX max_contact_points per free box (0: all contacts)")
-    parser.add_argument("--free-neighbours", action="store_true",
-                        help="PhysicsConfig.free_neighbours: free the boxes on the carriers and beside the new box too")
+    parser.add_argument("--carriers-only", action="store_true",
+                        help="PhysicsConfig.free_neighbours off: only the carriers free (the default before 2026-12-17)")
     parser.add_argument("--batches", type=int, default=2, help="rollouts per timed call, in batches of a chunk")
     parser.add_argument("--compare-whole-length", action="store_true",
                         help="also time K = 1 at the largest chunk with early_exit off (every rollout its whole settle time)")
@@ -134,7 +134,7 @@ def main(argv=None) -> int:
     base = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, settle_time=args.settle_time,
                                  free_tiers=physics.default_tiers(args.max_free),
                                  contacts_per_free_body=args.contacts_per_free_body,
-                                 free_neighbours=args.free_neighbours)
+                                 free_neighbours=not args.carriers_only)
     rows = []
     report = {"device": device.device_kind, "platform": device.platform, "jax": jax.__version__,
               "physics_config": dataclasses.asdict(base), "env_config": dataclasses.asdict(env_config),

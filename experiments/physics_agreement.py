@@ -33,6 +33,9 @@ cells too: every report must have the same K). The masks' scores (d), the varian
 timings are not pooled (a report keeps rates, not the counts under them). Physics configs may
 differ (the early exit on in some samples): the pooled report lists the fields that do, None for a
 field a report's version did not have yet (it ran as that field's default then: no early exit).
+`REPORT:VARIANT` pools a report's variant in place of its default (the same cells, draws and reference:
+a variant changes only MJX's rollouts), so samples that ran a setting as a variant pool with samples
+that ran it as their default.
 Two reports of the same sample (the same seed, say once with a variant's physics) are refused: the
 same arguments, or, for reports from before they were recorded, the same states (pairs and the
 fractions of feasible cells of each kind, which the states and boxes alone decide).
@@ -261,15 +264,38 @@ def intervals(pooled: dict, confidence: float = 0.95) -> dict:
             "mean_abs_dp_over_samples": [float(means.mean()) - spread, float(means.mean()) + spread]}
 
 
+def as_variant(report: dict, name: str) -> dict:
+    """The report with its variant `name`'s MJX results, (a), (b) and the groups' (b), in place of its
+    default's; the cells, the draws, the reference, (c) and the shortcut cells are the variant's too (a
+    variant re-simulates the same cells under the same draws). Raises KeyError without that variant."""
+    variants = report.get("variants", {})
+    if name not in variants:
+        raise KeyError(f"variant {name!r} (the report has {sorted(variants) or 'none'})")
+    variant = variants[name]
+    by_source = {group: {"cells": scores["cells"], "reference_stable": scores["reference_stable"],
+                         **variant["by_source"][group]} for group, scores in report["by_source"].items()}
+    kept = {key: value for key, value in report.items() if key not in ("variants", "e_local_reference", "d_masks")}
+    return {**kept, "physics_config": {**report["physics_config"], **variant["overrides"]},
+            "a_same_draws": variant["a_same_draws"], "b_probability": variant["b_probability"],
+            "by_source": by_source, "mjx_seconds": variant["mjx_seconds"], "pooled_variant": name}
+
+
 def pool_main(paths: list[str], out: str | None) -> int:
-    """`--pool`: reads the reports, pools them, prints a summary, writes `out` (if given)."""
+    """`--pool`: reads the reports (`PATH:VARIANT`: that variant's), pools them, prints a summary, writes
+    `out` (if given)."""
     reports = []
     for path in paths:
+        file_name, variant = path, None
+        if not os.path.exists(path) and ":" in path:
+            file_name, _, variant = path.rpartition(":")
         try:
-            with open(path) as file:
-                reports.append(json.load(file))
+            with open(file_name) as file:
+                report = json.load(file)
+            reports.append(as_variant(report, variant) if variant else report)
         except (OSError, ValueError) as error:
             raise SystemExit(f"--pool {path}: {error}") from None
+        except KeyError as error:
+            raise SystemExit(f"--pool {path}: no {error.args[0]}") from None
     try:
         pooled = pool_reports(reports, paths)
     except KeyError as error:
@@ -318,8 +344,9 @@ def main(argv=None) -> int:
                         help="(e): C on MJX's own scenes too (the same free and fixed boxes, the same draws), "
                              "to split MJX vs the reference into the engines' part and the local scene's")
     parser.add_argument("--out", default=None)
-    parser.add_argument("--pool", nargs="+", default=None, metavar="REPORT",
-                        help="pool these reports (disjoint samples) into --out; runs no physics")
+    parser.add_argument("--pool", nargs="+", default=None, metavar="REPORT[:VARIANT]",
+                        help="pool these reports (disjoint samples; with :VARIANT, that variant's results) into "
+                             "--out; runs no physics")
     args = parser.parse_args(argv)
     if args.pool is not None:
         given = [name for name, value in vars(args).items() if name not in ("pool", "out")

@@ -61,7 +61,10 @@ class PhysicsConfig:
     # Free too, after the carriers (while free slots last): the boxes resting on a free carrier (their
     # weight holds it down) and those within `neighbour_gap` of the new box (a noisy placement that
     # overlaps a wall shoves it instead of bouncing off a fixed one). The all-free reference has both.
-    free_neighbours: bool = False
+    # On three CPU samples of 61-62 pairs it moved mean |dP| against that reference from 0.019, 0.035 and
+    # 0.026 to 0.011, 0.023 and 0.017, every confident cell agreeing (README "Physics agreement"); on by
+    # default since 2026-12-17.
+    free_neighbours: bool = True
     max_static: int = 8  # S: static neighbours
     # Which static candidates the cap of S keeps: first those that carry a free body or the new box, then
     # those within `neighbour_gap` of the new box, nearest first, then the rest, nearest to a free body
@@ -172,7 +175,7 @@ class PhysicsConfig:
 RAN_BEFORE_FIELD = {
     "early_exit": False,  # every rollout ran its whole settle time
     "static_new_box_first": False,  # statics nearest to any free body first, ties by index
-    "free_neighbours": False,  # only carriers free (today's default too)
+    "free_neighbours": False,  # only the carriers free (the default before 2026-12-17)
 }
 
 

@@ -742,8 +742,10 @@ def test_scene_tiers_label_as_one_scene_size_does():
     tower = build((CUBE, 5, 5, TOWER_MASS))
     states = jax.tree.map(lambda leaf: jnp.asarray(leaf)[None], tower)
     dims, masses = jnp.asarray([[4, 4, 4]]), jnp.asarray([BRICK_MASS])  # small enough to fit beside it
+    # Carriers only: with free_neighbours the tower beside the floor cells would be freed too, and every
+    # cell would need both slots.
     one_size = PhysicsConfig(max_free=2, max_static=1, settle_time=0.3, num_draws=1, skip_floor=False,
-                             free_tiers=(), max_rollouts_per_call=16)
+                             free_tiers=(), max_rollouts_per_call=16, free_neighbours=False)
     tiered = dataclasses.replace(one_size, free_tiers=(1,))
     cells = np.array([[0, 0], [12, 0], [6, 6], [2, 6], [4, 6]])  # floor, floor, on the tower, overhangs
     pair, flat = np.zeros(len(cells), np.int32), cells[:, 0] * ENV.pallet_width + cells[:, 1]
@@ -761,7 +763,7 @@ def test_labellers_that_differ_only_in_scene_selection_share_the_rollout_program
     segments; a field the rollouts read (the friction) does not."""
     base = PhysicsConfig(max_free=2, max_static=1, free_tiers=(), settle_time=0.3)
     programs = physics.Labeller(ENV, base, NOISY)._advance
-    for change in ({"free_neighbours": True}, {"static_new_box_first": False}, {"solid_carriers_static": True},
+    for change in ({"free_neighbours": False}, {"static_new_box_first": False}, {"solid_carriers_static": True},
                    {"neighbour_gap": 2.0}, {"num_draws": 4, "skip_floor": False}):
         other = physics.Labeller(ENV, dataclasses.replace(base, **change), NOISY)._advance
         assert other[2] is programs[2], change
@@ -907,6 +909,37 @@ def test_agreement_pool_weights_each_figure_by_its_cells(tmp_path):
         script.main(["--pool", *paths])
     with pytest.raises(SystemExit, match="drop --seed"):
         script.main(["--pool", *paths, "--seed", "3"])
+
+
+def test_agreement_pool_takes_a_reports_variant_in_place_of_its_default(tmp_path):
+    """`--pool REPORT:VARIANT`: that variant's (a), (b) and groups' (b) stand in for the default's, with
+    the groups' cells and the physics config (its overrides applied) from the report; a missing variant
+    is refused by name."""
+    script = load_experiment("physics_agreement")
+    first = _agreement_report(100, 20, 0.02, 40, 40, {"dbl@5": (60, 0.01)}, early_exit=True,
+                              per_draw=(1.0, 0.5, 0.8), floor_cells=10, seed=0)
+    second = _agreement_report(300, 30, 0.04, 60, 57, {"dbl@5": (300, 0.04)}, early_exit=True,
+                               per_draw=(0.9, 0.7, 0.9), floor_cells=20, seed=1)
+    second["variants"] = {"freenb": {
+        "overrides": {"free_neighbours": True}, "mjx_seconds": 2.0,
+        "a_same_draws": {"all": 0.95, "off_knife_edge": 0.97, "on_knife_edge": 0.75},
+        "b_probability": {"mean_abs_dp": 0.01, "confident_cells": 60, "confident_agreement": 1.0},
+        "by_source": {"dbl@5": {"mean_abs_dp": 0.01, "confident_cells": 2, "confident_agreement": 1.0}}}}
+    paths = [str(tmp_path / "first.json"), str(tmp_path / "second.json")]
+    for path, report in zip(paths, (first, second)):
+        json.dump(report, open(path, "w"))
+    out = str(tmp_path / "pooled.json")
+    assert script.main(["--pool", paths[0], paths[1] + ":freenb", "--out", out]) == 0
+    pooled = json.load(open(out))
+    assert pooled["b_probability"]["mean_abs_dp"] == pytest.approx((100 * 0.02 + 300 * 0.01) / 400)
+    assert pooled["b_probability"]["confident_agreeing"] == 100 and pooled["b_probability"]["confident_cells"] == 100
+    assert pooled["a_same_draws"]["on_knife_edge"] == pytest.approx((20 * 0.5 + 30 * 0.75) / 50)
+    assert pooled["by_source"]["dbl@5"]["cells"] == 360
+    assert pooled["by_source"]["dbl@5"]["mean_abs_dp"] == pytest.approx((60 * 0.01 + 300 * 0.01) / 360)
+    assert pooled["physics_config_differences"] == {"free_neighbours": [False, True]}  # first: before the field
+    assert pooled["c_noise_floor"]["per_draw_agreement"] == pytest.approx((100 * 0.8 + 300 * 0.9) / 400)
+    with pytest.raises(SystemExit, match="no variant 'whole'.*freenb"):
+        script.main(["--pool", paths[0], paths[1] + ":whole"])
 
 
 def test_agreement_cells_rebuilds_a_reports_config_and_reads_cells():
