@@ -266,16 +266,19 @@ def intervals(pooled: dict, confidence: float = 0.95) -> dict:
 
 def as_variant(report: dict, name: str) -> dict:
     """The report with its variant `name`'s MJX results, (a), (b) and the groups' (b), in place of its
-    default's; the cells, the draws, the reference, (c) and the shortcut cells are the variant's too (a
-    variant re-simulates the same cells under the same draws). Raises KeyError without that variant."""
+    default's; the cells, the draws, the reference, (c) and the shortcut cells' reference figures hold
+    for the variant too (it re-simulates the same cells under the same draws). A variant does not run
+    MJX on the shortcut cells, so their `mjx_stable_fraction` is dropped (None). Raises KeyError
+    without that variant."""
     variants = report.get("variants", {})
     if name not in variants:
         raise KeyError(f"variant {name!r} (the report has {sorted(variants) or 'none'})")
     variant = variants[name]
     by_source = {group: {"cells": scores["cells"], "reference_stable": scores["reference_stable"],
                          **variant["by_source"][group]} for group, scores in report["by_source"].items()}
+    shortcut = {kind: {**scores, "mjx_stable_fraction": None} for kind, scores in report["shortcut_cells"].items()}
     kept = {key: value for key, value in report.items() if key not in ("variants", "e_local_reference", "d_masks")}
-    return {**kept, "physics_config": {**report["physics_config"], **variant["overrides"]},
+    return {**kept, "physics_config": {**report["physics_config"], **variant["overrides"]}, "shortcut_cells": shortcut,
             "a_same_draws": variant["a_same_draws"], "b_probability": variant["b_probability"],
             "by_source": by_source, "mjx_seconds": variant["mjx_seconds"], "pooled_variant": name}
 
@@ -291,7 +294,7 @@ def pool_main(paths: list[str], out: str | None) -> int:
         try:
             with open(file_name) as file:
                 report = json.load(file)
-            reports.append(as_variant(report, variant) if variant else report)
+            reports.append(report if variant is None else as_variant(report, variant))
         except (OSError, ValueError) as error:
             raise SystemExit(f"--pool {path}: {error}") from None
         except KeyError as error:

@@ -149,6 +149,8 @@ def collect(args: argparse.Namespace) -> int:
                          if getattr(args, name) is not None}
     if "max_free" in physics_overrides:
         physics_overrides["free_tiers"] = default_tiers(args.max_free)
+    if args.carriers_only:
+        physics_overrides["free_neighbours"] = False
     physics_config = PhysicsConfig(num_draws=args.draws, **physics_overrides)
     # The CoM mask costs ~40 % of a step: built only when the policy or the judge reads it.
     env = Palletization(config, stability=args.stability, with_com_mask="com" in (args.mask, args.stability))
@@ -372,6 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
     collect_parser.add_argument("--settle-time", type=float, default=None, help="seconds of settling (physics)")
     collect_parser.add_argument("--contacts-per-free-body", type=int, default=None,
                                 help="MJX contacts kept per free box, the deepest first (0: all; physics)")
+    collect_parser.add_argument("--carriers-only", action="store_true",
+                                help="free only the new box and its carriers, not the boxes on them or beside it "
+                                     "(PhysicsConfig.free_neighbours off: labels as before 2026-12-17; physics)")
     collect_parser.add_argument("--episodes-per-batch", type=int, default=32, help="episodes per compiled rollout")
     collect_parser.add_argument("--states-per-episode", type=int, default=4,
                                 help="states drawn per episode of a batch, on average")

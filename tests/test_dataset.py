@@ -464,13 +464,14 @@ def test_collect_rejects_bad_arguments():
 @pytest.mark.timeout(600)
 def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
     """The one MJX test here: `palletjax collect` on a 12-inch pallet, 3 states, one orientation, K = 2,
-    then `palletjax relabel` of what it wrote."""
+    carriers only (`--carriers-only`, recorded in the shard), then `palletjax relabel` of what it wrote."""
     jax.config.update("jax_cpu_enable_async_dispatch", False)  # MJX batches on the CPU can deadlock with it
     try:
         argv = ["collect", "--policy", "dbl", "--states", "3", "--out", str(tmp_path / "data"), "--draws", "2",
                 "--max-free", "2", "--max-static", "2", "--settle-time", "0.2", "--orientations", "0",
                 "--episodes-per-batch", "2", "--states-per-episode", "2", "--pallet", "12", "12", "12",
-                "--box-counts", "1", "1", "1", "1", "1", "--seed", "4", "--json", str(tmp_path / "summary.json")]
+                "--box-counts", "1", "1", "1", "1", "1", "--seed", "4", "--carriers-only",
+                "--json", str(tmp_path / "summary.json")]
         assert main(argv) == 0
     finally:
         jax.config.update("jax_cpu_enable_async_dispatch", True)
@@ -480,6 +481,8 @@ def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
     samples = Dataset(str(tmp_path / "data")).load()
     assert summary["written"] == len(samples) == summary["samples"] >= 1
     assert np.all(samples.num_draws == 2) and np.all(samples.source == "dbl") and np.all(samples.orientation == 0)
+    physics_meta = Dataset(str(tmp_path / "data")).shards[0]["meta"]["physics"]
+    assert physics_meta["free_neighbours"] is False and physics_meta["max_free"] == 2 and PhysicsConfig().free_neighbours
     # Probabilities are fractions of K = 2 draws; 0 off the mask; feasible cells decided without
     # simulating are certain: 1 (on the floor, on solid boxes) or 0 (toppling).
     assert set(np.unique(samples.probability).tolist()) <= {0.0, 0.5, 1.0}
@@ -523,6 +526,7 @@ def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
     assert checks == shards  # the pooled run plans each shard once; its rerun finds them written, plans none
     fresh, pooled = Dataset(str(tmp_path / "fresh")).load(), Dataset(str(tmp_path / "pooled")).load()
     assert np.all(fresh.num_draws == 2) and np.all(pooled.num_draws == 4)
+    assert Dataset(str(tmp_path / "fresh")).shards[0]["meta"]["physics"]["free_neighbours"] is False  # as stored
     np.testing.assert_array_equal(fresh.simulated, samples.simulated)
     np.testing.assert_allclose(pooled.probability, (samples.probability + fresh.probability) / 2)
     assert set(np.unique(pooled.probability).tolist()) <= {0.0, 0.25, 0.5, 0.75, 1.0}
@@ -582,7 +586,7 @@ def test_relabel_command_resumes_after_a_kill_with_the_draws_it_would_have_had(c
 
 def test_relabel_runs_an_old_shards_physics_as_it_ran(collected, tmp_path, monkeypatch):
     """A shard recorded before a PhysicsConfig field existed is relabelled with the value its labels
-    ran (`physics.RAN_BEFORE_FIELD`: whole-length rollouts, the old static ranking), not today's
+    ran (`physics.RAN_BEFORE_FIELD`: whole-length rollouts, the old static ranking, carriers only), not today's
     default, and the output records it."""
     samples, _ = collected
     physics_fields = dataclasses.asdict(PhysicsConfig(num_draws=1))
@@ -600,9 +604,12 @@ def test_relabel_runs_an_old_shards_physics_as_it_ran(collected, tmp_path, monke
     monkeypatch.setattr("palletjax.physics.Labeller", Recording)
     assert main(["relabel", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "fresh"), "--draws", "2"]) == 0
     assert len(seen) == 1 and not seen[0].early_exit and not seen[0].static_new_box_first
-    assert PhysicsConfig().early_exit and PhysicsConfig().static_new_box_first  # the defaults are otherwise
+    assert not seen[0].free_neighbours
+    # the defaults are otherwise
+    assert PhysicsConfig().early_exit and PhysicsConfig().static_new_box_first and PhysicsConfig().free_neighbours
     recorded = Dataset(str(tmp_path / "fresh")).shards[0]["meta"]["physics"]
     assert recorded["early_exit"] is False and recorded["static_new_box_first"] is False
+    assert recorded["free_neighbours"] is False
 
 
 def test_relabel_replaces_or_pools_the_stored_draws(collected):

@@ -685,6 +685,25 @@ def test_physics_judge_writes_settled_poses_back(physics_env):
     np.testing.assert_array_equal(np.asarray(second.placed_position[2:]), np.asarray(first.placed_position[2:]))
 
 
+def test_physics_judge_writes_a_freed_neighbours_pose_back():
+    """A cube set on the floor flush against a cube tower's side: with `free_neighbours` (the default)
+    the tower is freed in the judge's scene, the noisy placement shoves it, and its settled pose is
+    written back; carriers only, it is a static wall and keeps the pose it had."""
+    poses = {}
+    for free_neighbours in (True, False):
+        config = dataclasses.replace(CONFIG, free_neighbours=free_neighbours)
+        env = Palletization(ENV, stability=PhysicsJudge(ENV, config, NOISY))
+        step = jax.jit(env.step)
+        first, _ = step(queue_state(env, [CUBE, CUBE], [TOWER_MASS, TOWER_MASS]), action(0, 0))
+        second, timestep = step(first, action(6, 0))  # on the floor, touching the first cube's side
+        assert bool(timestep.placed_ok) and int(second.num_placed) == 2
+        poses[free_neighbours] = np.asarray(first.placed_position[0]), np.asarray(second.placed_position[0])
+    before, after = poses[True]
+    assert 0.01 < np.linalg.norm(after - before) < CONFIG.move_threshold  # shoved a little (0.13 in), kept
+    before, after = poses[False]
+    np.testing.assert_array_equal(after, before)
+
+
 def test_physics_judge_ends_the_episode_on_a_fall(physics_env):
     _, step, first = physics_env
     fallen, timestep = step(first, action(8, 4))  # brick centre 2 in past the tower edge
@@ -925,6 +944,7 @@ def test_agreement_pool_takes_a_reports_variant_in_place_of_its_default(tmp_path
         "a_same_draws": {"all": 0.95, "off_knife_edge": 0.97, "on_knife_edge": 0.75},
         "b_probability": {"mean_abs_dp": 0.01, "confident_cells": 60, "confident_agreement": 1.0},
         "by_source": {"dbl@5": {"mean_abs_dp": 0.01, "confident_cells": 2, "confident_agreement": 1.0}}}}
+    second["shortcut_cells"]["floor"]["mjx_stable_fraction"] = 0.5  # the default's MJX: not the variant's
     paths = [str(tmp_path / "first.json"), str(tmp_path / "second.json")]
     for path, report in zip(paths, (first, second)):
         json.dump(report, open(path, "w"))
@@ -938,8 +958,10 @@ def test_agreement_pool_takes_a_reports_variant_in_place_of_its_default(tmp_path
     assert pooled["by_source"]["dbl@5"]["mean_abs_dp"] == pytest.approx((60 * 0.01 + 300 * 0.01) / 360)
     assert pooled["physics_config_differences"] == {"free_neighbours": [False, True]}  # first: before the field
     assert pooled["c_noise_floor"]["per_draw_agreement"] == pytest.approx((100 * 0.8 + 300 * 0.9) / 400)
-    with pytest.raises(SystemExit, match="no variant 'whole'.*freenb"):
-        script.main(["--pool", paths[0], paths[1] + ":whole"])
+    assert pooled["shortcut_cells"]["floor"]["mjx_stable_fraction"] == 1.0  # the first's: no variant ran MJX there
+    for missing in ("whole", ""):  # an empty name is no variant either, not the default
+        with pytest.raises(SystemExit, match=f"no variant '{missing}'.*freenb"):
+            script.main(["--pool", paths[0], paths[1] + ":" + missing])
 
 
 def test_agreement_cells_rebuilds_a_reports_config_and_reads_cells():
@@ -1018,9 +1040,9 @@ def test_static_cap_keeps_supports_then_the_new_box_neighbours():
 
 def test_free_neighbours_frees_the_boxes_on_the_carriers_and_beside_the_new_box_after_the_carriers():
     """A cube placed on a brick's overhang: the brick carries it; a cube resting on the brick 2 in away
-    (ballast: it holds the brick down) and a cube on the floor touching the new one at an edge. By
-    default both are static neighbours; with `free_neighbours` they are freed too, after the carrier
-    and highest first, in the free slots there are."""
+    (ballast: it holds the brick down) and a cube on the floor touching the new one at an edge. With
+    `free_neighbours` off both are static neighbours; on (the default) they are freed too, after the
+    carrier and highest first, in the free slots there are."""
     state = build((BRICK, 0, 0, BRICK_MASS), (CUBE, 0, 0, TOWER_MASS), (CUBE, 10, 8, TOWER_MASS))
     brick, ballast, beside = 0, 1, 2
     corner, dims = jnp.asarray([8, 2, 6]), jnp.asarray(CUBE_DIMS)
