@@ -5,8 +5,9 @@ each paired with its first buffered box in a random orientation. Cells: a sample
 simulates, plus a few of each kind it decides without simulating (`skip_floor`, `skip_solid`: stable;
 `skip_toppling`: unstable), to check those shortcuts against the reference. `--variant` adds MJX
 configurations (more free bodies, no contact cap) scored against the same reference draws. MJX
-times (`mjx_seconds`) include compilation, the same for the default and each variant; the
-benchmarks time the warm path.
+times (`mjx_seconds`) include compilation, except where a variant changes only fields the rollouts
+do not read (the scene selection: `free_neighbours`, `static_new_box_first`, ...), whose MJX
+segments are the default's, compiled already; the benchmarks time the warm path.
 Every cell gets K noise draws; the C reference replays exactly the draws MJX used, and a second C run
 uses fresh draws (the noise floor). Reported:
   (a) MJX vs C on the same draws, per draw, on and off the knife edge (box centre on the support-hull

@@ -61,9 +61,8 @@ class PhysicsConfig:
     # Free too, after the carriers (while free slots last): the boxes resting on a free carrier (their
     # weight holds it down) and those within `neighbour_gap` of the new box (a noisy placement that
     # overlaps a wall shoves it instead of bouncing off a fixed one). The all-free reference has both.
-    # On three CPU samples of 61-62 pairs it moved mean |dP| against that reference from 0.019, 0.035 and
-    # 0.026 to 0.011, 0.023 and 0.017, every confident cell agreeing (README "Physics agreement"); on by
-    # default since 2026-12-17.
+    # On four CPU samples (249 pairs) it moved mean |dP| against that reference from 0.025 to 0.016, and
+    # confident agreement from 835 to 836 of 836 (README "Physics agreement"); on by default since 2026-12-17.
     free_neighbours: bool = True
     max_static: int = 8  # S: static neighbours
     # Which static candidates the cap of S keeps: first those that carry a free body or the new box, then
