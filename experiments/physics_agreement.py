@@ -275,6 +275,12 @@ def as_variant(report: dict, name: str) -> dict:
     if name not in variants:
         raise KeyError(f"variant {name!r} (the report has {sorted(variants) or 'none'})")
     variant = variants[name]
+    fields = [field for field in ("overrides", "a_same_draws", "b_probability", "by_source", "mjx_seconds")
+              if field not in variant]
+    groups = sorted(set(report["by_source"]) - set(variant.get("by_source", {})))
+    if fields or groups:
+        raise KeyError(f"{fields or ''}{' and ' if fields and groups else ''}"
+                       f"{f'results for the groups {groups}' if groups else ''} in variant {name!r}")
     by_source = {group: {"cells": scores["cells"], "reference_stable": scores["reference_stable"],
                          **variant["by_source"][group]} for group, scores in report["by_source"].items()}
     shortcut = {kind: {**scores, "mjx_stable_fraction": None} for kind, scores in report["shortcut_cells"].items()}

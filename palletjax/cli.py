@@ -322,7 +322,7 @@ def train_mask(args: argparse.Namespace) -> int:
                                               if args.extra_inputs else None)
     train_config = mask_model.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr,
                                           patience=args.patience, positive_weight=args.positive_weight,
-                                          seed=args.seed, augment=args.augment)
+                                          seed=args.seed, augment=args.augment, lr_schedule=args.lr_schedule)
     print(f"data={args.data}: {len(train_samples)} train / {len(validation_samples)} validation samples "
           f"(split by episode; {shared} validation samples whose input training holds dropped), "
           f"grid {length}x{width}, H={model_config.height_limit}")
@@ -407,6 +407,8 @@ def build_parser() -> argparse.ArgumentParser:
     train_mask_parser.add_argument("--epochs", type=int, default=30)
     train_mask_parser.add_argument("--batch-size", type=int, default=64)
     train_mask_parser.add_argument("--lr", type=float, default=1e-3)
+    train_mask_parser.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant",
+                                   help="cosine: decay the rate to 1 %% of --lr over --epochs (a resume needs the same --epochs)")
     train_mask_parser.add_argument("--patience", type=int, default=5, help="epochs without a better validation IoU")
     train_mask_parser.add_argument("--positive-weight", type=float, default=1.0, help="BCE weight of the stable class")
     train_mask_parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128],

@@ -47,6 +47,8 @@ EXTRA_INPUTS = {
     "resting": "resting height (max height under the footprint) / H",
 }
 SLACK_SCALE = 4.0  # in
+LR_SCHEDULES = ("constant", "cosine")
+LR_FLOOR = 0.01  # a cosine schedule's last learning rate, as a fraction of the first
 
 
 @dataclasses.dataclass(frozen=True)
@@ -379,6 +381,9 @@ class TrainConfig:
     # Each training sample mirrored in x and / or y, and transposed on a square pallet, at random
     # (`mirror_samples`): the physics has these symmetries, so the labels map exactly.
     augment: bool = False
+    # "constant", or "cosine": the learning rate decays from learning_rate to LR_FLOOR of it over
+    # `epochs` epochs (a cosine run resumes only with the same epochs, since they set the decay)
+    lr_schedule: str = "constant"
 
     def __post_init__(self) -> None:
         for name, low in (("epochs", 1), ("batch_size", 1), ("patience", 1), ("seed", 0)):
@@ -389,6 +394,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.learning_rate must be > 0, got {self.learning_rate!r}")
         if not self.positive_weight > 0:
             raise ValueError(f"TrainConfig.positive_weight must be > 0, got {self.positive_weight!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
 
 
 class Batch(NamedTuple):
@@ -496,7 +503,14 @@ def symmetric_probability(predict, heightmaps: np.ndarray, boxes: np.ndarray, ge
     return (total / len(flips)).astype(np.float32)
 
 
-def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+def make_optimizer(config: TrainConfig, steps_per_epoch: int = 1) -> optax.GradientTransformation:
+    """Adam at `config.learning_rate`, or under its cosine decay over `config.epochs * steps_per_epoch` steps.
+
+    The optimiser state's structure depends on the schedule only, not on the step count.
+    """
+    if config.lr_schedule == "cosine":
+        decay_steps = max(1, config.epochs * steps_per_epoch)
+        return optax.adam(optax.cosine_decay_schedule(config.learning_rate, decay_steps, alpha=LR_FLOOR))
     return optax.adam(config.learning_rate)
 
 
@@ -528,8 +542,10 @@ def make_eval_step(model: MaskModel):
 # Compiled steps kept per setting, so repeated `train` / `evaluate` calls (a resume, one training per
 # outer-loop iteration, the final evaluation) compile once.
 @functools.lru_cache(maxsize=8)
-def _compiled_train_step(model_config: MaskModelConfig, learning_rate: float, positive_weight: float):
-    optimizer = make_optimizer(TrainConfig(learning_rate=learning_rate))
+def _compiled_train_step(model_config: MaskModelConfig, learning_rate: float, positive_weight: float,
+                         lr_schedule: str = "constant", epochs: int = 1, steps_per_epoch: int = 1):
+    optimizer = make_optimizer(TrainConfig(epochs=epochs, learning_rate=learning_rate, lr_schedule=lr_schedule),
+                               steps_per_epoch)
     return make_train_step(MaskModel(model_config), optimizer, positive_weight)
 
 
@@ -610,8 +626,12 @@ def train(
     model.config.check_boxes(train_data.box_dims, "train_data.box_dims")
     if validation_data is not None:
         model.config.check_boxes(validation_data.box_dims, "validation_data.box_dims")
-    optimizer = make_optimizer(config)
-    train_step = _compiled_train_step(model.config, config.learning_rate, config.positive_weight)
+    steps_per_epoch = epoch_order(config.seed, 0, count, config.batch_size).shape[0]
+    optimizer = make_optimizer(config, steps_per_epoch)
+    # a constant rate's step ignores epochs: one compiled step serves every epoch count
+    decay = (config.epochs, steps_per_epoch) if config.lr_schedule == "cosine" else (1, 1)
+    train_step = _compiled_train_step(model.config, config.learning_rate, config.positive_weight,
+                                      config.lr_schedule, *decay)
     params = model.init(jax.random.PRNGKey(config.seed))
     opt_state = optimizer.init(params)
     best_params, history, step, start_epoch = params, [], 0, 0
@@ -619,9 +639,10 @@ def train(
     validation_count = len(validation_data.heightmap) if validation_data is not None else 0
     # extra_config as the checkpoint's JSON gives it back (tuples as lists, numpy values as numbers)
     extra = json.loads(json.dumps(extra_config or {}, default=_json_value))
-    # What a resumed run must share with the saved one (epochs and patience may change), its data's size included.
-    train_settings = {name: value for name, value in dataclasses.asdict(config).items()
-                      if name not in ("epochs", "patience")}
+    # What a resumed run must share with the saved one (patience may change, and epochs under a
+    # constant rate), its data's size included.
+    free = ("epochs", "patience") if config.lr_schedule == "constant" else ("patience",)
+    train_settings = {name: value for name, value in dataclasses.asdict(config).items() if name not in free}
     resumable = _resumable(train_settings, extra, [count, validation_count])
 
     checkpointer = checkpoint.Checkpointer(checkpoint_dir) if checkpoint_dir else None
@@ -632,7 +653,8 @@ def train(
             raise ValueError(
                 f"checkpoint in {checkpoint_dir} is for model {saved['model']}, not {model.config.to_json()}"
             )
-        # A field older checkpoints lack had its default then (augment False, positive_weight 1.0).
+        # A field older checkpoints lack had its default then (augment False, positive_weight 1.0,
+        # lr_schedule "constant").
         defaults = dataclasses.asdict(TrainConfig())
         saved_resumable = _resumable({name: saved["train"].get(name, defaults[name]) for name in train_settings},
                                      saved.get("extra", {}), saved.get("samples", [count, validation_count]))

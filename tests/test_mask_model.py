@@ -399,6 +399,44 @@ def test_training_resumes_from_the_last_checkpoint(tmp_path):
     assert longer.step == 8 and len(longer.history) == 4
 
 
+def test_a_cosine_schedule_decays_the_rate_over_the_epochs_and_resumes_only_with_them(tmp_path):
+    # Adam's first update of a scalar is -lr * sign(grad); under the cosine schedule the step
+    # sizes fall from lr to LR_FLOOR * lr over epochs * steps_per_epoch steps, and then stay there.
+    config = TrainConfig(epochs=2, learning_rate=0.1, lr_schedule="cosine")
+    optimizer = mask_model.make_optimizer(config, steps_per_epoch=5)
+    state, x, sizes = optimizer.init(jnp.zeros(())), jnp.zeros(()), []
+    for _ in range(12):
+        updates, state = optimizer.update(jnp.ones(()), state, x)  # a constant gradient: |update| = rate
+        sizes.append(float(-updates))
+    np.testing.assert_allclose(sizes[0], 0.1, rtol=1e-5)
+    np.testing.assert_allclose(sizes[5], 0.1 * (mask_model.LR_FLOOR + (1 - mask_model.LR_FLOOR) * 0.5), rtol=1e-4)
+    np.testing.assert_allclose(sizes[10:], 0.1 * mask_model.LR_FLOOR, rtol=1e-4)
+    assert all(a > b for a, b in zip(sizes[:10], sizes[1:11]))
+    constant = mask_model.make_optimizer(dataclasses.replace(config, lr_schedule="constant"), steps_per_epoch=5)
+    assert float(-constant.update(jnp.ones(()), constant.init(jnp.zeros(())), x)[0]) == pytest.approx(0.1, rel=1e-5)
+    with pytest.raises(ValueError, match=r"TrainConfig.lr_schedule must be one of \('constant', 'cosine'\), got 'linear'"):
+        TrainConfig(lr_schedule="linear")
+    # Training: a cosine run's later steps move the parameters less than a constant one's, and the
+    # epochs that set its decay are part of what a resume must match.
+    scenes = hand_built_scenes(4, seed=2)
+    model, run = MaskModel(TINY_MODEL), str(tmp_path / "cosine")
+    cosine = TrainConfig(epochs=2, batch_size=2, learning_rate=3e-3, patience=10, lr_schedule="cosine")
+    result = mask_model.train(model, scenes, None, cosine, checkpoint_dir=run, progress=False, log=None)
+    assert result.step == 4
+    with pytest.raises(ValueError, match="other settings or data.*train.epochs"):
+        mask_model.train(model, scenes, None, dataclasses.replace(cosine, epochs=3), checkpoint_dir=run,
+                         progress=False, log=None)
+    with pytest.raises(ValueError, match="other settings or data.*train.lr_schedule"):
+        mask_model.train(model, scenes, None, dataclasses.replace(cosine, lr_schedule="constant"),
+                         checkpoint_dir=run, progress=False, log=None)
+    loaded_model, loaded_params, saved = mask_model.load_trained(run)
+    assert saved["train"]["lr_schedule"] == "cosine"
+    assert_trees_equal(loaded_params, result.params)
+    straight = mask_model.train(model, scenes, None, dataclasses.replace(cosine, lr_schedule="constant"),
+                                progress=False, log=None)
+    assert any(not np.allclose(a, b) for a, b in zip(jax.tree.leaves(result.params), jax.tree.leaves(straight.params)))
+
+
 def test_without_validation_data_the_best_epoch_goes_by_training_loss_even_above_one():
     scenes = hand_built_scenes(4, seed=3)
     model = MaskModel(TINY_MODEL)
