@@ -15,7 +15,10 @@ Reported per mask, label kind and source policy (and over all): IoU, precision, 
 rate (FP / (FP + TN)); for the learned probability, its calibration (ECE, reliability curve) against
 the soft probability; the label-noise ceiling (`palletjax.label_noise`): what a mask that knew every
 cell's true probability can be expected to score against these labels, the expected ceiling of
-every IoU here, with the range the labels allow. A picture sets heightmap, physics probability, support mask and learned mask
+every IoU here, with the range the labels allow; and where each mask's errors against the denoised
+labels fall, by the label's stable count k of K, beside the oracle's expected errors in each bin (an
+error at k = 8 of 16 is one the labels' noise alone makes likely; at k = 0 or 16 it is the mask's).
+A picture sets heightmap, physics probability, support mask and learned mask
 side by side for a few samples.
 
     python experiments/mask_iou.py --data data/dbl data/hm data/random --run runs/mask0 \\
@@ -47,6 +50,7 @@ LABELS = ("denoised", "single_draw")
 VIEWS = ("plain", "symmetric")
 THRESHOLD = 0.5  # the learned mask: probability >= this
 SWEEP = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)  # its operating points, also scored
+KNIFE_EDGE = 0.125  # labels with |k / K - 0.5| <= this are the knife edge in the printed error summary
 
 
 def analytic_masks(samples: dataset.Samples, height_limit: int, batch_size: int = 512) -> dict[str, np.ndarray]:
@@ -181,6 +185,41 @@ def load_samples(data: list[str], split: str, fraction: float | None, default_he
     return samples, height_limit, excluded
 
 
+def errors_by_label_count(probability: np.ndarray, num_draws: np.ndarray, masks: dict[str, np.ndarray],
+                          cells: np.ndarray, ceiling: dict | None) -> list[dict]:
+    """Each mask's errors against the denoised labels (k / K >= 0.5), per (K, k) bin of the labels.
+
+    probability: (M, L, W) stable fractions k / K; num_draws: (M,) K; masks: name -> (M, L, W) bool;
+    cells: (M, L, W) bool, the cells scored; ceiling: `label_noise.label_ceiling` of those cells (its
+    per-bin oracle errors are added as "oracle_errors"), or None. Rows in (K, k) order.
+    """
+    draws = np.broadcast_to(num_draws[:, None, None], probability.shape)[cells].astype(np.int64)
+    stable = np.round(probability[cells] * draws).astype(np.int64)
+    oracle = {(row["draws"], row["stable"]): row["oracle_errors"] for row in (ceiling or {}).get("observed_by_count", [])}
+    rows = []
+    for k_draws, k in np.unique(np.stack([draws, stable], axis=-1), axis=0):
+        in_bin = (draws == k_draws) & (stable == k)
+        label = bool(k >= 0.5 * k_draws - 1e-9)
+        rows.append({"draws": int(k_draws), "stable": int(k), "label_stable": label, "cells": int(in_bin.sum()),
+                     "errors": {name: int(np.sum(mask[cells][in_bin] != label)) for name, mask in masks.items()},
+                     "oracle_errors": oracle.get((int(k_draws), int(k)))})
+    return rows
+
+
+def knife_edge_summary(rows: list[dict]) -> dict:
+    """{"knife_edge" | "elsewhere": {"cells", "errors": per mask, "oracle_errors"}} of `errors_by_label_count`
+    rows, the knife edge being the bins with |k / K - 0.5| <= KNIFE_EDGE (oracle_errors None if any bin lacks it)."""
+    summary = {}
+    for part in ("knife_edge", "elsewhere"):
+        chosen = [row for row in rows
+                  if (abs(row["stable"] / row["draws"] - 0.5) <= KNIFE_EDGE + 1e-9) == (part == "knife_edge")]
+        oracle = [row["oracle_errors"] for row in chosen]
+        summary[part] = {"cells": sum(row["cells"] for row in chosen),
+                         "errors": {name: sum(row["errors"][name] for row in chosen) for name in MASKS},
+                         "oracle_errors": None if None in oracle else float(sum(oracle))}
+    return summary
+
+
 def make_reference(samples: dataset.Samples, height_limit: int, seed: int, info: dict) -> Reference:
     """Labels (denoised; single-draw from key `seed`), analytic masks and label ceiling of `samples`."""
     draws = sorted(set(samples.num_draws.tolist()))
@@ -234,6 +273,10 @@ def score(reference: Reference, run: str, symmetric: bool, threshold: float, swe
                        for group, cells in reference.group_cells.items() if group != "all"}
     calibration = mask_model.finalize_metrics(mask_model.metric_counts(
         jnp.asarray(probability_learned), jnp.asarray(samples.probability), jnp.asarray(geometric)))
+    by_count = {group: errors_by_label_count(samples.probability, samples.num_draws, masks, cells,
+                                             reference.ceiling.get(group))
+                for group, cells in reference.group_cells.items() if cells.any()}
+    knife_edge = {group: knife_edge_summary(rows) for group, rows in by_count.items()}
 
     info = reference.info
     print(f"{run}{' (symmetry-averaged)' if symmetric else ''}: {info['samples']} {info['split']} samples "
@@ -258,12 +301,18 @@ def score(reference: Reference, run: str, symmetric: bool, threshold: float, swe
     if split is not None:
         print(f"two labellings of {split['half_draws']} draws each (split halves, measured): IoU {split['iou']:.4f}, "
               f"agreement {split['agreement']:.4f}")
+    for part, m in knife_edge["all"].items():
+        oracle = "" if m["oracle_errors"] is None else f", the oracle's expected {m['oracle_errors']:.0f}"
+        print(f"errors against denoised labels, {part.replace('_', ' ')} (|k/K - 0.5| "
+              f"{'<=' if part == 'knife_edge' else '>'} {KNIFE_EDGE}), {m['cells']} cells: "
+              + ", ".join(f"{name} {m['errors'][name]}" for name in MASKS) + oracle)
     for value, scores in sweep.items():
         m = scores["denoised"]
         print(f"learned at threshold {value}: denoised IoU {m['iou']:.4f}, false-stable {m['false_stable_rate']:.4f}")
     report = {
         "table": table, "threshold_sweep": sweep, "threshold_sweep_by_source": sweep_by_source,
         "label_ceiling": reference.ceiling, "label_split_half": split,
+        "errors_by_label_count": by_count, "errors_knife_edge": knife_edge,
         "calibration": {k: calibration[k] for k in ("ece", "reliability", "loss")},
         **info, "threshold": threshold, "symmetries": symmetric, "run": os.path.abspath(run),
         "model": model.config.to_json(), "device": jax.devices()[0].device_kind,

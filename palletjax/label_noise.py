@@ -173,6 +173,7 @@ def label_ceiling(probability: np.ndarray, draws: np.ndarray, fresh_draws: tuple
     "false_stable_rate_bounds" over the priors that fit}, "between_labellings": {K': two independent
     labellings of K' draws each against each other: "iou", "agreement" and their bounds},
     "observed": the oracle against the given labels themselves (NPMLE posterior of each cell),
+    "observed_by_count": per (K, k) bin of the labels, its cells and the oracle's expected errors there,
     "ambiguous_fraction": NPMLE prior mass with p in [0.2, 0.8], "fit": EM's iterations and
     log-likelihood, and the inputs' sizes}.
     """
@@ -228,6 +229,11 @@ def label_ceiling(probability: np.ndarray, draws: np.ndarray, fresh_draws: tuple
     labelled = pairs[:, 1] >= threshold * pairs[:, 0] - 1e-9
     observed = _scores(np.sum(counts * says_stable * labelled), np.sum(counts * says_stable * ~labelled),
                        np.sum(counts * (1 - says_stable) * labelled), np.sum(counts * (1 - says_stable) * ~labelled))
-    return {"observed": observed, "fresh": fresh, "between_labellings": between, "cells": int(probability.size),
+    # Where the oracle's expected errors against these labels fall: per (K, k) bin of the counts.
+    errors = counts * np.where(labelled, 1 - says_stable, says_stable)
+    by_count = [{"draws": int(a), "stable": int(b), "cells": int(c), "oracle_errors": float(e)}
+                for (a, b), c, e in zip(pairs, counts, errors)]
+    return {"observed": observed, "observed_by_count": by_count, "fresh": fresh, "between_labellings": between,
+            "cells": int(probability.size),
             "draws": sorted(set(draws.tolist())), "threshold": threshold, "confidence": confidence, "z": z,
             "ambiguous_fraction": float(weight[(grid >= 0.2) & (grid <= 0.8)].sum()), "fit": fit}

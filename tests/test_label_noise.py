@@ -32,6 +32,13 @@ def test_ceiling_matches_the_exact_oracle_score_on_a_known_population():
     exact = tp / (tp + fp + fn)
     assert result["observed"]["iou"] == pytest.approx(exact, abs=0.006)
     assert result["fresh"]["16"]["iou"] == pytest.approx(exact, abs=0.006)
+    # Its expected errors per count bin add up to FP + FN, and sit where the noise puts them: a cell
+    # labelled 16 of 16 is one the oracle calls stable; most errors are the 0.6 cells' low counts.
+    by_count = {row["stable"]: row for row in result["observed_by_count"]}
+    assert sum(row["cells"] for row in by_count.values()) == cells and all(row["draws"] == 16 for row in by_count.values())
+    assert sum(row["oracle_errors"] for row in by_count.values()) == pytest.approx(cells * (fp + fn), rel=0.06)  # ~2 sd of ~1,150
+    assert by_count[16]["oracle_errors"] < 1e-6 * by_count[16]["cells"]
+    assert sum(by_count[k]["oracle_errors"] for k in range(5, 8)) > 0.5 * cells * (fp + fn)
     # The priors that fit the histogram hold the true one: the bounds bracket the exact score, and
     # on a population this well separated they are narrow.
     low_bound, high_bound = result["fresh"]["16"]["iou_bounds"]

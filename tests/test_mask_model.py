@@ -514,6 +514,9 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert set(table) == {"denoised", "single_draw"} and set(table["denoised"]) == {"support", "com", "learned"}
     # The labels are the support rule itself: the support mask scores exactly 1 against them.
     assert table["denoised"]["support"]["iou"] == 1.0 and table["denoised"]["support"]["false_stable_rate"] == 0.0
+    rows = reports[out]["errors_by_label_count"]["all"]  # so no bin holds an error of it
+    assert all(row["errors"]["support"] == 0 for row in rows) and sum(row["cells"] for row in rows) == table[
+        "denoised"]["support"]["cells"]
 
     # Samples of another pallet height would be normalised wrongly: refused, naming both pallets.
     taller = str(tmp_path / "taller")
@@ -530,6 +533,27 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     dataset.Dataset(shared).append(dataset.concatenate([scenes, copy]), SCENE_CONFIG)
     samples, height, excluded = mask_iou.load_samples([shared], "validation", 0.3, 8, [], None, 0)
     assert excluded == 1 and len(samples) == held.sum() and height == 8
+
+
+def test_mask_iou_places_each_error_in_its_labels_count_bin():
+    mask_iou = load_experiment("mask_iou")
+    probability = np.array([[[0.0, 0.5], [0.75, 1.0]], [[0.5, 0.25], [0.0, 0.0]]], np.float32)  # K = 4, 2 samples
+    masks = {"support": np.array([[[True, False], [True, False]], [[True, True], [False, False]]]),
+             "com": probability >= 0.5, "learned": np.zeros((2, 2, 2), bool)}
+    cells = np.ones((2, 2, 2), bool)
+    cells[1, 1, 1] = False  # not scored
+    ceiling = {"observed_by_count": [{"draws": 4, "stable": 2, "cells": 2, "oracle_errors": 0.75}]}
+    rows = mask_iou.errors_by_label_count(probability, np.array([4, 4]), masks, cells, ceiling)
+    assert [(r["stable"], r["cells"], r["label_stable"]) for r in rows] == [
+        (0, 2, False), (1, 1, False), (2, 2, True), (3, 1, True), (4, 1, True)]
+    assert [r["errors"]["support"] for r in rows] == [1, 1, 1, 0, 1]
+    assert [r["errors"]["com"] for r in rows] == [0] * 5  # the labels themselves
+    assert [r["errors"]["learned"] for r in rows] == [0, 0, 2, 1, 1]  # every stable label missed
+    assert [r["oracle_errors"] for r in rows] == [None, None, 0.75, None, None]
+    summary = mask_iou.knife_edge_summary(rows)  # K = 4: only k = 2 is within 0.125 of a half
+    assert summary["knife_edge"] == {"cells": 2, "errors": {"support": 1, "com": 0, "learned": 2}, "oracle_errors": 0.75}
+    assert summary["elsewhere"]["cells"] == 5 and summary["elsewhere"]["errors"]["support"] == 3
+    assert summary["elsewhere"]["oracle_errors"] is None  # a bin without the oracle's figure
 
 
 def test_mask_pipeline_trains_and_scores_data_labelled_elsewhere(tmp_path):
