@@ -214,8 +214,9 @@ def knife_edge_summary(rows: list[dict]) -> dict:
         chosen = [row for row in rows
                   if (abs(row["stable"] / row["draws"] - 0.5) <= KNIFE_EDGE + 1e-9) == (part == "knife_edge")]
         oracle = [row["oracle_errors"] for row in chosen]
+        names = rows[0]["errors"] if rows else ()
         summary[part] = {"cells": sum(row["cells"] for row in chosen),
-                         "errors": {name: sum(row["errors"][name] for row in chosen) for name in MASKS},
+                         "errors": {name: sum(row["errors"][name] for row in chosen) for name in names},
                          "oracle_errors": None if None in oracle else float(sum(oracle))}
     return summary
 
@@ -305,7 +306,7 @@ def score(reference: Reference, run: str, symmetric: bool, threshold: float, swe
         oracle = "" if m["oracle_errors"] is None else f", the oracle's expected {m['oracle_errors']:.0f}"
         print(f"errors against denoised labels, {part.replace('_', ' ')} (|k/K - 0.5| "
               f"{'<=' if part == 'knife_edge' else '>'} {KNIFE_EDGE}), {m['cells']} cells: "
-              + ", ".join(f"{name} {m['errors'][name]}" for name in MASKS) + oracle)
+              + ", ".join(f"{name} {count}" for name, count in m["errors"].items()) + oracle)
     for value, scores in sweep.items():
         m = scores["denoised"]
         print(f"learned at threshold {value}: denoised IoU {m['iou']:.4f}, false-stable {m['false_stable_rate']:.4f}")

@@ -270,7 +270,7 @@ def as_variant(report: dict, name: str) -> dict:
     default's; the cells, the draws, the reference, (c) and the shortcut cells' reference figures hold
     for the variant too (it re-simulates the same cells under the same draws). A variant does not run
     MJX on the shortcut cells, so their `mjx_stable_fraction` is dropped (None). Raises KeyError
-    without that variant."""
+    without that variant, or where it lacks a field or one of the default's groups."""
     variants = report.get("variants", {})
     if name not in variants:
         raise KeyError(f"variant {name!r} (the report has {sorted(variants) or 'none'})")
@@ -279,8 +279,9 @@ def as_variant(report: dict, name: str) -> dict:
               if field not in variant]
     groups = sorted(set(report["by_source"]) - set(variant.get("by_source", {})))
     if fields or groups:
-        raise KeyError(f"{fields or ''}{' and ' if fields and groups else ''}"
-                       f"{f'results for the groups {groups}' if groups else ''} in variant {name!r}")
+        lacking = ([f"field{'s' if len(fields) > 1 else ''} {', '.join(fields)}"] if fields else []) + (
+            [f"results for the group{'s' if len(groups) > 1 else ''} {', '.join(groups)}"] if groups else [])
+        raise KeyError(f"{' and '.join(lacking)} in variant {name!r}")
     by_source = {group: {"cells": scores["cells"], "reference_stable": scores["reference_stable"],
                          **variant["by_source"][group]} for group, scores in report["by_source"].items()}
     shortcut = {kind: {**scores, "mjx_stable_fraction": None} for kind, scores in report["shortcut_cells"].items()}

@@ -503,13 +503,16 @@ def symmetric_probability(predict, heightmaps: np.ndarray, boxes: np.ndarray, ge
     return (total / len(flips)).astype(np.float32)
 
 
-def make_optimizer(config: TrainConfig, steps_per_epoch: int = 1) -> optax.GradientTransformation:
-    """Adam at `config.learning_rate`, or under its cosine decay over `config.epochs * steps_per_epoch` steps.
+def make_optimizer(config: TrainConfig, steps_per_epoch: int | None = None) -> optax.GradientTransformation:
+    """Adam at `config.learning_rate`, or under its cosine decay over `config.epochs * steps_per_epoch`
+    steps (`num_batches` of the training data; required for a cosine schedule).
 
     The optimiser state's structure depends on the schedule only, not on the step count.
     """
     if config.lr_schedule == "cosine":
-        decay_steps = max(1, config.epochs * steps_per_epoch)
+        if steps_per_epoch is None or steps_per_epoch < 1:
+            raise ValueError(f"make_optimizer: a cosine schedule needs steps_per_epoch >= 1, got {steps_per_epoch!r}")
+        decay_steps = config.epochs * steps_per_epoch
         return optax.adam(optax.cosine_decay_schedule(config.learning_rate, decay_steps, alpha=LR_FLOOR))
     return optax.adam(config.learning_rate)
 
@@ -579,11 +582,16 @@ class TrainResult(NamedTuple):
     stopped_early: bool
 
 
+def num_batches(count: int, batch_size: int) -> int:
+    """Optimiser steps per epoch over `count` training samples (the last batch wrapped round)."""
+    return max(1, math.ceil(count / batch_size))
+
+
 def epoch_order(seed: int, epoch: int, count: int, batch_size: int) -> np.ndarray:
     """(num_batches, batch_size) sample indices for an epoch: a seeded shuffle, wrapped to whole batches."""
     order = np.random.default_rng([seed, epoch]).permutation(count)
-    num_batches = max(1, math.ceil(count / batch_size))
-    return np.resize(order, num_batches * batch_size).reshape(num_batches, batch_size)
+    batches = num_batches(count, batch_size)
+    return np.resize(order, batches * batch_size).reshape(batches, batch_size)
 
 
 def _json_value(value):
@@ -626,7 +634,7 @@ def train(
     model.config.check_boxes(train_data.box_dims, "train_data.box_dims")
     if validation_data is not None:
         model.config.check_boxes(validation_data.box_dims, "validation_data.box_dims")
-    steps_per_epoch = epoch_order(config.seed, 0, count, config.batch_size).shape[0]
+    steps_per_epoch = num_batches(count, config.batch_size)
     optimizer = make_optimizer(config, steps_per_epoch)
     # a constant rate's step ignores epochs: one compiled step serves every epoch count
     decay = (config.epochs, steps_per_epoch) if config.lr_schedule == "cosine" else (1, 1)
@@ -733,7 +741,7 @@ def load_trained(directory: str, step: int | None = None) -> tuple[MaskModel, An
         saved = checkpointer.restore_config(step)
         model = MaskModel(MaskModelConfig.from_json(saved["model"]))
         params = model.init(jax.random.PRNGKey(0))
-        optimizer = make_optimizer(TrainConfig(**saved["train"]))
+        optimizer = make_optimizer(TrainConfig(**saved["train"]), steps_per_epoch=1)  # the state's structure only
         template = {"params": params, "opt_state": optimizer.init(params), "best_params": params, "step": 0}
         state, saved = checkpointer.restore(template, step)
     return model, state["best_params"], saved

@@ -10,6 +10,7 @@ import dataclasses
 import itertools
 import json
 import os
+import shutil
 
 import chex
 import jax
@@ -384,11 +385,13 @@ def test_training_resumes_from_the_last_checkpoint(tmp_path):
     wider = MaskModel(dataclasses.replace(TINY_MODEL, extra_inputs=("support",), max_footprint=3))
     with pytest.raises(ValueError, match=r"is for model .*not .*'extra_inputs': \['support'\]"):
         mask_model.train(wider, train, validation, config, checkpoint_dir=run, progress=False, log=None)
-    # A checkpoint from before `augment` and `positive_weight` existed resumes as the defaults it had.
+    # A checkpoint from before `augment`, `positive_weight` and `lr_schedule` existed resumes as the
+    # defaults it had.
     with checkpoint.Checkpointer(run) as checkpointer:
         saved = checkpointer.restore_config()
     assert saved["train"]["augment"] is False
-    older = {**saved, "train": {k: v for k, v in saved["train"].items() if k not in ("augment", "positive_weight")}}
+    older = {**saved, "train": {k: v for k, v in saved["train"].items()
+                                if k not in ("augment", "positive_weight", "lr_schedule")}}
     old_run = str(tmp_path / "old")
     template = {"params": resumed.params, "opt_state": optax.adam(3e-3).init(resumed.params),
                 "best_params": resumed.params, "step": 0}
@@ -416,25 +419,48 @@ def test_a_cosine_schedule_decays_the_rate_over_the_epochs_and_resumes_only_with
     assert float(-constant.update(jnp.ones(()), constant.init(jnp.zeros(())), x)[0]) == pytest.approx(0.1, rel=1e-5)
     with pytest.raises(ValueError, match=r"TrainConfig.lr_schedule must be one of \('constant', 'cosine'\), got 'linear'"):
         TrainConfig(lr_schedule="linear")
-    # Training: a cosine run's later steps move the parameters less than a constant one's, and the
-    # epochs that set its decay are part of what a resume must match.
-    scenes = hand_built_scenes(4, seed=2)
+    with pytest.raises(ValueError, match="cosine schedule needs steps_per_epoch >= 1, got None"):
+        mask_model.make_optimizer(config)
+    # Training decays over epochs x batches: the same as a hand-run loop under that schedule (a decay
+    # over any other length of steps gives other parameters).
+    scenes = hand_built_scenes(6, seed=2)
     model, run = MaskModel(TINY_MODEL), str(tmp_path / "cosine")
-    cosine = TrainConfig(epochs=2, batch_size=2, learning_rate=3e-3, patience=10, lr_schedule="cosine")
+    cosine = TrainConfig(epochs=3, batch_size=2, learning_rate=3e-2, patience=10, lr_schedule="cosine")
     result = mask_model.train(model, scenes, None, cosine, checkpoint_dir=run, progress=False, log=None)
-    assert result.step == 4
+    assert result.step == 9
+
+    def by_hand(steps_per_epoch):
+        optimizer = mask_model.make_optimizer(cosine, steps_per_epoch)
+        step = mask_model.make_train_step(model, optimizer)
+        params = model.init(jax.random.PRNGKey(cosine.seed))
+        state = optimizer.init(params)
+        for epoch in range(cosine.epochs):
+            for indices in mask_model.epoch_order(cosine.seed, epoch, len(scenes.heightmap), cosine.batch_size):
+                params, state, _ = step(params, state, mask_model.make_batch(scenes, indices))
+        return params
+
+    chex.assert_trees_all_close(result.params, by_hand(3), rtol=1e-5, atol=1e-6)
+    assert any(not np.allclose(a, b, atol=1e-6) for a, b in zip(jax.tree.leaves(result.params),
+                                                                 jax.tree.leaves(by_hand(1))))
+    # Killed after the second epoch (its checkpoint removed), resumed: the uninterrupted run's parameters.
+    checkpointer = checkpoint.Checkpointer(run)
+    assert checkpointer.all_steps() == [3, 6, 9]
+    checkpointer.close()
+    shutil.rmtree(os.path.join(run, "9"))
+    logged = []
+    resumed = mask_model.train(model, scenes, None, cosine, checkpoint_dir=run, progress=False, log=logged.append)
+    assert "step 6" in logged[0] and resumed.step == 9
+    chex.assert_trees_all_close(resumed.params, result.params, rtol=1e-5, atol=1e-6)
+    # The epochs that set the decay are part of what a resume must match; so is the schedule.
     with pytest.raises(ValueError, match="other settings or data.*train.epochs"):
-        mask_model.train(model, scenes, None, dataclasses.replace(cosine, epochs=3), checkpoint_dir=run,
+        mask_model.train(model, scenes, None, dataclasses.replace(cosine, epochs=4), checkpoint_dir=run,
                          progress=False, log=None)
     with pytest.raises(ValueError, match="other settings or data.*train.lr_schedule"):
         mask_model.train(model, scenes, None, dataclasses.replace(cosine, lr_schedule="constant"),
                          checkpoint_dir=run, progress=False, log=None)
     loaded_model, loaded_params, saved = mask_model.load_trained(run)
     assert saved["train"]["lr_schedule"] == "cosine"
-    assert_trees_equal(loaded_params, result.params)
-    straight = mask_model.train(model, scenes, None, dataclasses.replace(cosine, lr_schedule="constant"),
-                                progress=False, log=None)
-    assert any(not np.allclose(a, b) for a, b in zip(jax.tree.leaves(result.params), jax.tree.leaves(straight.params)))
+    assert_trees_equal(loaded_params, resumed.params)
 
 
 def test_without_validation_data_the_best_epoch_goes_by_training_loss_even_above_one():
@@ -481,10 +507,12 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert main([*argv[:4], str(tmp_path / "other"), "--extra-inputs", "height"]) == 2
     assert "extra_inputs must be distinct names from ['resting', 'slack', 'support']" in capsys.readouterr().err
     extra_run = str(tmp_path / "run_extra")
-    assert main([*argv[:4], extra_run, *argv[5:], "--extra-inputs", "support", "slack", "--augment"]) == 0
+    assert main([*argv[:4], extra_run, *argv[5:], "--extra-inputs", "support", "slack", "--augment",
+                 "--lr-schedule", "cosine"]) == 0
     saved = json.load(open(os.path.join(extra_run, "metrics.json")))["model"]
     assert saved["extra_inputs"] == ["support", "slack"] and saved["max_footprint"] == 3
-    assert json.load(open(os.path.join(extra_run, "metrics.json")))["train"]["augment"] is True
+    saved_train = json.load(open(os.path.join(extra_run, "metrics.json")))["train"]
+    assert saved_train["augment"] is True and saved_train["lr_schedule"] == "cosine"
 
     # The measurement script runs on the result: every mask against both label kinds, JSON out.
     mask_iou = load_experiment("mask_iou")

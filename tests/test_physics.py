@@ -965,7 +965,7 @@ def test_agreement_pool_takes_a_reports_variant_in_place_of_its_default(tmp_path
     # A variant without a group the default has, or without a field, is named as such.
     del second["variants"]["freenb"]["by_source"]["dbl@5"], second["variants"]["freenb"]["mjx_seconds"]
     json.dump(second, open(paths[1], "w"))
-    with pytest.raises(SystemExit, match=r"no \['mjx_seconds'\] and results for the groups \['dbl@5'\] in variant 'freenb'"):
+    with pytest.raises(SystemExit, match=r"no field mjx_seconds and results for the group dbl@5 in variant 'freenb'"):
         script.main(["--pool", paths[0], paths[1] + ":freenb"])
 
 
