@@ -185,23 +185,25 @@ def load_samples(data: list[str], split: str, fraction: float | None, default_he
     return samples, height_limit, excluded
 
 
-def errors_by_label_count(probability: np.ndarray, num_draws: np.ndarray, masks: dict[str, np.ndarray],
-                          cells: np.ndarray, ceiling: dict | None) -> list[dict]:
-    """Each mask's errors against the denoised labels (k / K >= 0.5), per (K, k) bin of the labels.
+def errors_by_label_count(probability: np.ndarray, num_draws: np.ndarray, labels: np.ndarray,
+                          masks: dict[str, np.ndarray], cells: np.ndarray, ceiling: dict | None) -> list[dict]:
+    """Each mask's errors against `labels`, per (K, k) bin of the labels' stable counts.
 
-    probability: (M, L, W) stable fractions k / K; num_draws: (M,) K; masks: name -> (M, L, W) bool;
+    probability: (M, L, W) stable fractions k / K; num_draws: (M,) K; labels: (M, L, W) bool, the
+    denoised labels (one value per bin, since they are k / K >= 0.5); masks: name -> (M, L, W) bool;
     cells: (M, L, W) bool, the cells scored; ceiling: `label_noise.label_ceiling` of those cells (its
     per-bin oracle errors are added as "oracle_errors"), or None. Rows in (K, k) order.
     """
     draws = np.broadcast_to(num_draws[:, None, None], probability.shape)[cells].astype(np.int64)
     stable = np.round(probability[cells] * draws).astype(np.int64)
+    label = labels[cells]
+    wrong = {name: mask[cells] != label for name, mask in masks.items()}  # (C,) each
     oracle = {(row["draws"], row["stable"]): row["oracle_errors"] for row in (ceiling or {}).get("observed_by_count", [])}
     rows = []
     for k_draws, k in np.unique(np.stack([draws, stable], axis=-1), axis=0):
         in_bin = (draws == k_draws) & (stable == k)
-        label = bool(k >= 0.5 * k_draws - 1e-9)
-        rows.append({"draws": int(k_draws), "stable": int(k), "label_stable": label, "cells": int(in_bin.sum()),
-                     "errors": {name: int(np.sum(mask[cells][in_bin] != label)) for name, mask in masks.items()},
+        rows.append({"draws": int(k_draws), "stable": int(k), "label_stable": bool(label[in_bin][0]),
+                     "cells": int(in_bin.sum()), "errors": {name: int(np.sum(w[in_bin])) for name, w in wrong.items()},
                      "oracle_errors": oracle.get((int(k_draws), int(k)))})
     return rows
 
@@ -209,12 +211,11 @@ def errors_by_label_count(probability: np.ndarray, num_draws: np.ndarray, masks:
 def knife_edge_summary(rows: list[dict]) -> dict:
     """{"knife_edge" | "elsewhere": {"cells", "errors": per mask, "oracle_errors"}} of `errors_by_label_count`
     rows, the knife edge being the bins with |k / K - 0.5| <= KNIFE_EDGE (oracle_errors None if any bin lacks it)."""
-    summary = {}
+    summary, names = {}, rows[0]["errors"] if rows else ()
     for part in ("knife_edge", "elsewhere"):
         chosen = [row for row in rows
                   if (abs(row["stable"] / row["draws"] - 0.5) <= KNIFE_EDGE + 1e-9) == (part == "knife_edge")]
         oracle = [row["oracle_errors"] for row in chosen]
-        names = rows[0]["errors"] if rows else ()
         summary[part] = {"cells": sum(row["cells"] for row in chosen),
                          "errors": {name: sum(row["errors"][name] for row in chosen) for name in names},
                          "oracle_errors": None if None in oracle else float(sum(oracle))}
@@ -274,8 +275,8 @@ def score(reference: Reference, run: str, symmetric: bool, threshold: float, swe
                        for group, cells in reference.group_cells.items() if group != "all"}
     calibration = mask_model.finalize_metrics(mask_model.metric_counts(
         jnp.asarray(probability_learned), jnp.asarray(samples.probability), jnp.asarray(geometric)))
-    by_count = {group: errors_by_label_count(samples.probability, samples.num_draws, masks, cells,
-                                             reference.ceiling.get(group))
+    by_count = {group: errors_by_label_count(samples.probability, samples.num_draws, labels["denoised"], masks,
+                                             cells, reference.ceiling.get(group))
                 for group, cells in reference.group_cells.items() if cells.any()}
     knife_edge = {group: knife_edge_summary(rows) for group, rows in by_count.items()}
 

@@ -571,7 +571,7 @@ def test_mask_iou_places_each_error_in_its_labels_count_bin():
     cells = np.ones((2, 2, 2), bool)
     cells[1, 1, 1] = False  # not scored
     ceiling = {"observed_by_count": [{"draws": 4, "stable": 2, "cells": 2, "oracle_errors": 0.75}]}
-    rows = mask_iou.errors_by_label_count(probability, np.array([4, 4]), masks, cells, ceiling)
+    rows = mask_iou.errors_by_label_count(probability, np.array([4, 4]), probability >= 0.5, masks, cells, ceiling)
     assert [(r["stable"], r["cells"], r["label_stable"]) for r in rows] == [
         (0, 2, False), (1, 1, False), (2, 2, True), (3, 1, True), (4, 1, True)]
     assert [r["errors"]["support"] for r in rows] == [1, 1, 1, 0, 1]
