@@ -21,6 +21,52 @@ def _check_ranges(args: argparse.Namespace, ranges: dict[str, tuple[int, int | N
             raise ValueError(f"--{name.replace('_', '-')} must be {allowed}, got {value}")
 
 
+def _check_engine(args: argparse.Namespace) -> None:
+    """--engine's own flags: --workers for C MuJoCo, --devices for MJX (raised before any physics)."""
+    if args.workers is not None:
+        _check_ranges(args, {"workers": (1, 1024)})
+    if args.engine == "mjx" and args.workers is not None:
+        raise ValueError("--workers is for --engine c (the C MuJoCo processes); MJX shards over --devices")
+    if args.engine == "c" and args.devices is not None:
+        raise ValueError("--devices is for --engine mjx; C MuJoCo runs on --workers processes")
+
+
+def _engine_workers(args: argparse.Namespace) -> int:
+    """--engine c's processes: --workers, or every CPU core."""
+    import os
+
+    return args.workers or os.cpu_count() or 1
+
+
+def _engine_device(args: argparse.Namespace) -> str:
+    """What --engine labels on, in words (recorded with the labels)."""
+    if args.engine == "mjx":
+        import jax
+
+        return jax.devices()[0].device_kind
+    workers = _engine_workers(args)
+    return f"cpu: C MuJoCo, {workers} process{'es' if workers > 1 else ''}"
+
+
+def _make_labeller(args: argparse.Namespace, env_config, physics_config):
+    """The labeller of --engine: MJX on --devices, or C MuJoCo on --workers processes."""
+    from palletjax.physics import CLabeller, Labeller
+
+    if args.engine == "mjx":
+        return Labeller(env_config, physics_config, devices=args.devices)
+    return CLabeller(env_config, physics_config, workers=_engine_workers(args))
+
+
+def _add_engine_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--engine", choices=["mjx", "c"], default="mjx",
+                        help="mjx: MJX on the accelerator (default); c: C MuJoCo on CPU processes, the same "
+                             "scenes, draws and statics (physics.CLabeller), for machines without one")
+    parser.add_argument("--devices", type=int, default=None,
+                        help="--engine mjx: accelerators to shard the labelling over (default: all visible)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="--engine c: processes running C MuJoCo (default: every CPU core)")
+
+
 def _add_env_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--buffer", type=int, default=1, help="buffer size N, 1..5 (default 1)")
     parser.add_argument("--pallet", type=int, nargs=3, default=(25, 25, 25), metavar=("L", "W", "H"),
@@ -127,6 +173,7 @@ def collect(args: argparse.Namespace) -> int:
     """Run a planner, physics-label the buffered boxes of uniformly sampled visited states, append to a dataset."""
     _check_ranges(args, {"states": (1, None), "draws": (1, None), "iteration": INT32_RANGE, "seed": SEED_RANGE,
                          "episodes_per_batch": (1, None), "states_per_episode": (1, None)})
+    _check_engine(args)
     orientations = _parse_orientations(args.orientations)
     config = _env_config(args)
 
@@ -142,7 +189,7 @@ def collect(args: argparse.Namespace) -> int:
     from palletjax.env import Palletization
     from palletjax.heuristics import make_planner
     from palletjax.io import atomic_write_json
-    from palletjax.physics import Labeller, PhysicsConfig, default_tiers
+    from palletjax.physics import PhysicsConfig, default_tiers
 
     physics_overrides = {name: getattr(args, name) for name in
                          ("max_free", "max_static", "settle_time", "contacts_per_free_body")
@@ -159,12 +206,12 @@ def collect(args: argparse.Namespace) -> int:
     # Before any physics: the index and every shard's checksum, and that these samples fit --out.
     stored = store.hashes()
     store.check_fits([config.pallet_length, config.pallet_width], config.num_boxes, config.height_limit)
-    labeller = Labeller(config, physics_config, devices=args.devices)  # all visible devices by default
+    labeller, device = _make_labeller(args, config, physics_config), _engine_device(args)
     meta = {"policy": args.policy, "mask": args.mask, "stability": args.stability, "seed": args.seed,
             "iteration": args.iteration, "states": args.states, "orientations": list(orientations),
             "episodes_per_batch": args.episodes_per_batch, "states_per_episode": args.states_per_episode,
             "physics": dataclasses.asdict(physics_config), "env": dataclasses.asdict(config),
-            "device": jax.devices()[0].device_kind}
+            "engine": args.engine, "device": device}
     start, written = time.perf_counter(), [0]
 
     def write(batch: int, samples) -> None:  # each labelled batch appended at once: a kill loses only the one in flight
@@ -193,7 +240,7 @@ def collect(args: argparse.Namespace) -> int:
           f"(probability >= 0.5)")
     print(f"  labelling      {summary['samples_per_second']:.1f} samples/s, {summary['rollouts_per_second']:.0f} "
           f"rollouts/s ({summary['simulated_cells']} cells x {physics_config.num_draws} draws in {elapsed:.1f} s, "
-          f"{jax.devices()[0].device_kind})")
+          f"{device})")
     if args.json:
         atomic_write_json(args.json, {**summary, **meta})
     return 0
@@ -204,6 +251,7 @@ def relabel(args: argparse.Namespace) -> int:
     _check_ranges(args, {"draws": (1, None), "pairs_per_call": (1, None), "seed": SEED_RANGE})
     import os
 
+    _check_engine(args)
     if os.path.abspath(args.data) == os.path.abspath(args.out):
         raise ValueError("--out must be another folder than --data (a relabelled sample has the same identity)")
 
@@ -212,7 +260,7 @@ def relabel(args: argparse.Namespace) -> int:
 
     from palletjax import dataset
     from palletjax.io import as_tuples, atomic_write_json
-    from palletjax.physics import RAN_BEFORE_FIELD, Labeller, PhysicsConfig
+    from palletjax.physics import RAN_BEFORE_FIELD, PhysicsConfig
     from palletjax.types import EnvConfig
 
     source = dataset.Dataset(args.data)
@@ -221,9 +269,9 @@ def relabel(args: argparse.Namespace) -> int:
     # Every shard checked before any physics runs: checksums, recorded configs.
     labellers = {}
 
-    def labeller_for(env_config, physics_config):  # one Labeller (and its compiled programs) per config
+    def labeller_for(env_config, physics_config):  # one labeller (and its compiled programs) per config
         if (env_config, physics_config) not in labellers:
-            labellers[env_config, physics_config] = Labeller(env_config, physics_config, devices=args.devices)
+            labellers[env_config, physics_config] = _make_labeller(args, env_config, physics_config)
         return labellers[env_config, physics_config]
 
     def history_of(meta: dict) -> list:  # earlier relabel records (one dict before they became a list)
@@ -233,9 +281,9 @@ def relabel(args: argparse.Namespace) -> int:
     target = dataset.Dataset(args.out)  # first: a wrong --out is refused before any planning
     done = target.hashes()  # checks the output's shards; a rerun skips the shards already written
     wanted = {"from": os.path.abspath(args.data), "draws": args.draws, "add": args.add, "seed": args.seed,
-              "pairs_per_call": args.pairs_per_call}
+              "pairs_per_call": args.pairs_per_call, "engine": args.engine}
     for entry in target.shards:
-        last = (history_of(entry.get("meta", {})) or [{}])[-1]
+        last = {"engine": "mjx", **(history_of(entry.get("meta", {})) or [{}])[-1]}  # records before engines: MJX
         if {name: last.get(name) for name in wanted} != wanted:
             raise ValueError(f"--out {args.out} holds shard {entry['file']} relabelled with "
                              f"{ {name: last.get(name) for name in wanted} }, not {wanted}: use another --out")
@@ -263,6 +311,7 @@ def relabel(args: argparse.Namespace) -> int:
             dataset.check_planned_cells(labeller_for(env_config, physics_config), samples, env_config, entry["file"])
         tasks.append((number, entry, meta, env_config, physics_config))  # arrays read again below: no hoard
     key = dataset.relabel_key(args.seed)
+    device = _engine_device(args)
     start, written, rollouts, summary = time.perf_counter(), 0, 0, []
     with tqdm(total=len(source), desc="relabel", unit="sample") as bar:
         bar.update(len(source) - sum(int(entry["num_samples"]) for _, entry, *_ in tasks))  # done before
@@ -278,18 +327,25 @@ def relabel(args: argparse.Namespace) -> int:
                                          cells_checked=args.add)  # checked above, before any physics
             rollouts += int(samples.simulated.sum()) * args.draws
             info = {**wanted, "shard": entry["file"], "draws_total": sorted(set(relabelled.num_draws.tolist())),
-                    "device": jax.devices()[0].device_kind}
+                    "device": device}
+            # Records from before engines were named: the last replacing relabel's engine, or else MJX.
+            stored_engine = meta.get("engine") or next(
+                (record.get("engine", "mjx") for record in reversed(history_of(meta)) if not record.get("add")), "mjx")
+            engine = (args.engine if not args.add or stored_engine == args.engine
+                      else f"{stored_engine}+{args.engine}")  # pooled draws of both engines
             written += target.append(relabelled, env_config, {
-                **meta, "physics": dataclasses.asdict(physics_config), "relabel": [*history_of(meta), info]})
+                **meta, "physics": dataclasses.asdict(physics_config), "engine": engine,
+                "relabel": [*history_of(meta), info]})
             summary.append(dataset.summarize(relabelled))
     elapsed = time.perf_counter() - start
     draws = sorted(set(target.load().num_draws.tolist())) if len(target) else []
     print(f"relabel {args.data} -> {args.out}: {written} samples written ({len(target)} in {args.out}), "
           f"K = {draws}, {rollouts} rollouts in {elapsed:.1f} s ({rollouts / max(elapsed, 1e-9):.0f}/s, "
-          f"{jax.devices()[0].device_kind})")
+          f"{device})")
     if args.json:
         atomic_write_json(args.json, {"written": written, "samples": len(target), "draws": draws, "rollouts": rollouts,
-                                      "seconds": elapsed, "add": args.add, "seed": args.seed, "shards": summary})
+                                      "seconds": elapsed, "add": args.add, "seed": args.seed, "engine": args.engine,
+                                      "device": device, "shards": summary})
     return 0
 
 
@@ -381,8 +437,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect_parser.add_argument("--states-per-episode", type=int, default=4,
                                 help="states drawn per episode of a batch, on average")
     collect_parser.add_argument("--json", default=None, help="write the summary here")
-    collect_parser.add_argument("--devices", type=int, default=None,
-                                help="accelerators to shard the labelling over (default: all visible)")
+    _add_engine_arguments(collect_parser)
     collect_parser.add_argument("--distributed", action="store_true",
                                 help="call jax.distributed.initialize() first: one process per host")
     _add_env_arguments(collect_parser)
@@ -397,7 +452,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 help="pool the fresh draws with the stored ones (K + draws) instead of replacing them")
     relabel_parser.add_argument("--seed", type=int, default=0, help="key of the fresh draws (never collect's)")
     relabel_parser.add_argument("--pairs-per-call", type=int, default=256, help="samples per labeller call")
-    relabel_parser.add_argument("--devices", type=int, default=None, help="devices to shard rollouts over (default all)")
+    _add_engine_arguments(relabel_parser)
     relabel_parser.add_argument("--json", default=None, help="write the summary here")
     relabel_parser.set_defaults(handler=relabel)
 

@@ -24,6 +24,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
+import multiprocessing
+import os
 from typing import NamedTuple
 
 import jax
@@ -930,7 +933,56 @@ class Labels(NamedTuple):
     num_draws: int  # K
 
 
-class Labeller:
+class _CellLabeller:
+    """What the MJX and C labellers share: the plan (`plan_cells`: which cells need simulating) and the
+    labels made from it by the subclass's `rollout_cells(key, states, dims, masses, pair, cell) -> (M, K)`,
+    its engine. Subclasses set `env_config`, `config` and `_plan` (the jitted, vmapped `plan_cells`)."""
+
+    env_config: EnvConfig
+    config: PhysicsConfig
+
+    def label(self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array) -> Labels:
+        """Args:
+          key: PRNG key; draws depend on (key, pair index, cell) only.
+          states: batched EnvState (P, ...).
+          dims: (P, 3) int32 oriented box dims (inches).
+          masses: (P,) float32 kg.
+        Returns: Labels with (P, L, W) arrays.
+        """
+        dims = jnp.asarray(dims, jnp.int32)
+        masses = jnp.asarray(masses, jnp.float32)
+        plan = self.plan(states, dims)
+        to_simulate = np.asarray(plan.simulate)
+        pair, x, y = np.nonzero(to_simulate)
+        stable = self.rollout_cells(key, states, dims, masses, pair, x * self.env_config.pallet_width + y)
+        probability = np.asarray(plan.decided).copy()
+        probability[pair, x, y] = stable.mean(axis=1)
+        probability = jnp.asarray(probability)
+        return Labels(
+            probability, probability >= self.config.hard_threshold, jnp.asarray(to_simulate), self.config.num_draws
+        )
+
+    def plan(self, states: EnvState, dims: jax.Array) -> CellPlan:
+        """Which cells of each pair need simulating: CellPlan of (P, L, W) arrays."""
+        count = _check_pairs(states, dims)
+        states, dims = _pad_pairs((states, jnp.asarray(dims, jnp.int32)), count)
+        return jax.tree.map(lambda leaf: leaf[:count], self._plan(states, dims))
+
+    def _checked_cells(self, states: EnvState, dims, masses, pair, cell) -> tuple[int, np.ndarray, np.ndarray]:
+        """(P, pair (M,) int32, flat cell (M,) int32), or ValueError naming what is out of range."""
+        count = _check_pairs(states, dims, masses)
+        pair, cell = np.asarray(pair, np.int32), np.asarray(cell, np.int32)
+        cells = self.env_config.pallet_length * self.env_config.pallet_width
+        if len(pair) != len(cell) or (len(pair) and not (0 <= pair.min() and pair.max() < count
+                                                         and 0 <= cell.min() and cell.max() < cells)):
+            raise ValueError(f"pair and cell must have one length, pair indices in 0..{count - 1} and flat cells "
+                             f"in 0..{cells - 1} (x * W + y), got {len(pair)} and {len(cell)} entries, pairs "
+                             f"{pair.min(initial=0)}..{pair.max(initial=0)}, cells "
+                             f"{cell.min(initial=0)}..{cell.max(initial=0)}")
+        return count, pair, cell
+
+
+class Labeller(_CellLabeller):
     """Labels every cell of many (state, oriented box) pairs: the MJX segments compile once per scene
     size and batch width (`_bucket`: at most 4), whatever the number of pairs or draws, and are shared
     by every labeller of one physics setting; the cheap plan and scene selection compile once per
@@ -987,47 +1039,12 @@ class Labeller:
             )(pair, cell)
         )
 
-    def label(self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array) -> Labels:
-        """Args:
-          key: PRNG key; draws depend on (key, pair index, cell) only.
-          states: batched EnvState (P, ...).
-          dims: (P, 3) int32 oriented box dims (inches).
-          masses: (P,) float32 kg.
-        Returns: Labels with (P, L, W) arrays.
-        """
-        dims = jnp.asarray(dims, jnp.int32)
-        masses = jnp.asarray(masses, jnp.float32)
-        plan = self.plan(states, dims)
-        to_simulate = np.asarray(plan.simulate)
-        pair, x, y = np.nonzero(to_simulate)
-        stable = self.rollout_cells(key, states, dims, masses, pair, x * self.env_config.pallet_width + y)
-        probability = np.asarray(plan.decided).copy()
-        probability[pair, x, y] = stable.mean(axis=1)
-        probability = jnp.asarray(probability)
-        return Labels(
-            probability, probability >= self.config.hard_threshold, jnp.asarray(to_simulate), self.config.num_draws
-        )
-
-    def plan(self, states: EnvState, dims: jax.Array) -> CellPlan:
-        """Which cells of each pair need simulating: CellPlan of (P, L, W) arrays."""
-        count = _check_pairs(states, dims)
-        states, dims = _pad_pairs((states, jnp.asarray(dims, jnp.int32)), count)
-        return jax.tree.map(lambda leaf: leaf[:count], self._plan(states, dims))
-
     def rollout_cells(
         self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array, pair: np.ndarray, cell: np.ndarray
     ) -> np.ndarray:
         """Simulate the given (pair index, flat cell) list: (M,) each -> (M, K) bool stable, streamed
         through a batch of at most `max_rollouts_per_call` slots per scene size."""
-        pair, cell = np.asarray(pair, np.int32), np.asarray(cell, np.int32)
-        count = _check_pairs(states, dims, masses)
-        cells = self.env_config.pallet_length * self.env_config.pallet_width
-        if len(pair) != len(cell) or (len(pair) and not (0 <= pair.min() and pair.max() < count
-                                                         and 0 <= cell.min() and cell.max() < cells)):
-            raise ValueError(f"pair and cell must have one length, pair indices in 0..{count - 1} and flat cells "
-                             f"in 0..{cells - 1} (x * W + y), got {len(pair)} and {len(cell)} entries, pairs "
-                             f"{pair.min(initial=0)}..{pair.max(initial=0)}, cells "
-                             f"{cell.min(initial=0)}..{cell.max(initial=0)}")
+        count, pair, cell = self._checked_cells(states, dims, masses, pair, cell)
         # P padded to a power of two: a new number of pairs mostly reuses the compiled free-body count
         # and scene selection (the MJX rollouts hold no P at all); pair indices, and so the draws,
         # are unchanged.
@@ -1354,3 +1371,61 @@ def local_reference_stability(scenes: Scene, config: PhysicsConfig) -> np.ndarra
             mujoco.mj_step(model, data)
         stable[r] = bool(np.all(_within_thresholds(qpos, data.qpos, config) | ~scene.free_active))
     return stable
+
+
+def _local_reference_task(task: tuple[Scene, PhysicsConfig]) -> np.ndarray:
+    return local_reference_stability(*task)
+
+
+class CLabeller(_CellLabeller):
+    """Labels like `Labeller`, with C MuJoCo on CPU cores instead of MJX: the same plan (the same cells
+    decided by statics), the same local scenes and the same noise draws (`drawn_scenes`, under the same
+    key), each rollout run by `local_reference_stability` in a process pool of `workers`.
+
+    For machines without an accelerator: on 2 CPU cores it runs about 17x the rollouts of MJX on the
+    same cores (the README's "Physics labels"). Its rollouts run the whole `settle_time` (no early
+    exit), and C and MJX part on a few draws of the same scene (about 1 % of draws in the agreement
+    experiments), so labels from the two engines are close, not identical.
+    """
+
+    cells_per_task = 16  # cells of K draws per pool task; also the (padded) batch of `drawn_scenes`
+
+    def __init__(self, env_config: EnvConfig, config: PhysicsConfig = PhysicsConfig(),
+                 params: PhysicsParams = PhysicsParams(), workers: int | None = None):
+        params.validate()
+        workers = (os.cpu_count() or 1) if workers is None else workers
+        if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or not 1 <= workers <= 1024:
+            raise ValueError(f"workers must be an integer in 1..1024 (processes running C MuJoCo), got {workers!r}")
+        self.env_config, self.config, self.params, self.workers = env_config, config, params, int(workers)
+        self._plan = jax.jit(jax.vmap(lambda s, d: plan_cells(s, d, env_config, config)))
+        self._scenes = jax.jit(
+            lambda key, states, dims, masses, pair, cell: drawn_scenes(key, states, dims, masses, pair, cell,
+                                                                       env_config, config, params))
+
+    def rollout_cells(self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array,
+                      pair: np.ndarray, cell: np.ndarray) -> np.ndarray:
+        """(M,) (pair index, flat cell) -> (M, K) bool stable, on `workers` processes."""
+        count, pair, cell = self._checked_cells(states, dims, masses, pair, cell)
+        draws = self.config.num_draws
+        if not len(pair):
+            return np.zeros((0, draws), bool)
+        states, dims, masses = _pad_pairs((states, jnp.asarray(dims, jnp.int32), jnp.asarray(masses, jnp.float32)),
+                                          count)
+        def tasks():  # built as the pool asks: a group of tasks in memory at a time, not all scenes
+            for size, pair_chunk, cell_chunk in _chunks(pair, cell, self.cells_per_task):
+                if len(pair_chunk) != self.cells_per_task:  # one shape for the jitted scene builder
+                    pair_chunk = np.pad(pair_chunk, (0, self.cells_per_task - len(pair_chunk)))
+                    cell_chunk = np.pad(cell_chunk, (0, self.cells_per_task - len(cell_chunk)))
+                scenes = self._scenes(key, states, dims, masses, jnp.asarray(pair_chunk), jnp.asarray(cell_chunk))
+                yield jax.tree.map(lambda leaf: np.asarray(leaf)[:size].reshape((size * draws,) + leaf.shape[2:]),
+                                   scenes), self.config
+
+        results, group = [], 16 * self.workers
+        if self.workers == 1:
+            results = [_local_reference_task(task) for task in tasks()]
+        else:
+            with multiprocessing.get_context("spawn").Pool(self.workers) as pool:
+                pending = tasks()
+                while chunk := list(itertools.islice(pending, group)):
+                    results += pool.map(_local_reference_task, chunk, chunksize=1)
+        return np.concatenate(results).reshape(len(pair), draws)

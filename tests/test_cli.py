@@ -60,6 +60,10 @@ def test_evaluate_writes_a_report_and_a_picture(tmp_path, capsys):
         (["collect", "--out", "unused", "--iteration", str(2**31)], "--iteration must be in 0..2147483647"),
         (["collect", "--out", "unused", "--seed", "-1"], "--seed must be in 0..4294967295"),
         (["relabel", "--data", "a", "--out", "b", "--seed", str(2**32)], "--seed must be in 0..4294967295"),
+        (["relabel", "--data", "a", "--out", "b", "--engine", "c", "--workers", "0"], "--workers must be in 1..1024"),
+        (["relabel", "--data", "a", "--out", "b", "--workers", "2"], "--workers is for --engine c"),
+        (["relabel", "--data", "a", "--out", "b", "--engine", "c", "--devices", "1"], "--devices is for --engine mjx"),
+        (["collect", "--out", "unused", "--workers", "2"], "--workers is for --engine c"),
         (["train-mask", "--data", "a", "--out", "b", "--seed", str(2**40)], "--seed must be in 0..4294967295"),
     ],
 )

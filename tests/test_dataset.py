@@ -483,6 +483,7 @@ def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
     assert np.all(samples.num_draws == 2) and np.all(samples.source == "dbl") and np.all(samples.orientation == 0)
     physics_meta = Dataset(str(tmp_path / "data")).shards[0]["meta"]["physics"]
     assert physics_meta["free_neighbours"] is False and physics_meta["max_free"] == 2 and PhysicsConfig().free_neighbours
+    assert Dataset(str(tmp_path / "data")).shards[0]["meta"]["engine"] == "mjx"
     # Probabilities are fractions of K = 2 draws; 0 off the mask; feasible cells decided without
     # simulating are certain: 1 (on the floor, on solid boxes) or 0 (toppling).
     assert set(np.unique(samples.probability).tolist()) <= {0.0, 0.5, 1.0}
@@ -537,6 +538,39 @@ def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
     assert main(["relabel", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "pooled"), "--draws", "3",
                  "--seed", "5", "--add"]) == 2
     assert "relabelled with" in capsys.readouterr().err
+
+    # `--engine c`: C MuJoCo on the same scenes under the same key, so the MJX run's draws: the same
+    # cells simulated, and the same labels but where the two engines part (a knife-edge draw or so).
+    assert main(["relabel", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "in_c"), "--draws", "2",
+                 "--seed", "5", "--engine", "c", "--workers", "1", "--json", str(tmp_path / "in_c.json")]) == 0
+    in_c = Dataset(str(tmp_path / "in_c")).load()
+    np.testing.assert_array_equal(in_c.simulated, fresh.simulated)
+    np.testing.assert_array_equal(in_c.probability[~in_c.simulated], fresh.probability[~fresh.simulated])
+    same = np.mean(in_c.probability[in_c.simulated] == fresh.probability[fresh.simulated])
+    assert same >= 0.9, f"C and MJX labels agree on only {same:.0%} of the simulated cells, on the same draws"
+    record = Dataset(str(tmp_path / "in_c")).shards[0]["meta"]["relabel"][-1]
+    assert record["engine"] == "c" and record["device"] == "cpu: C MuJoCo, 1 process"
+    assert Dataset(str(tmp_path / "in_c")).shards[0]["meta"]["engine"] == "c"
+    assert Dataset(str(tmp_path / "pooled")).shards[0]["meta"]["engine"] == "mjx"
+    assert json.load(open(tmp_path / "in_c.json"))["engine"] == "c"
+
+
+@pytest.mark.timeout(600)
+def test_collect_command_labels_with_c_mujoco(tmp_path, capsys):
+    """`palletjax collect --engine c`: the same collection labelled by C MuJoCo in this process
+    (physics.CLabeller, one worker), recorded as such."""
+    argv = ["collect", "--policy", "dbl", "--states", "2", "--out", str(tmp_path / "data"), "--draws", "2",
+            "--max-free", "2", "--max-static", "2", "--settle-time", "0.2", "--orientations", "0",
+            "--episodes-per-batch", "2", "--states-per-episode", "1", "--pallet", "12", "12", "12",
+            "--box-counts", "1", "1", "1", "1", "1", "--seed", "4", "--engine", "c", "--workers", "1"]
+    assert main(argv) == 0
+    assert "cpu: C MuJoCo, 1 process" in capsys.readouterr().out
+    store = Dataset(str(tmp_path / "data"))
+    samples, meta = store.load(), store.shards[0]["meta"]
+    assert meta["engine"] == "c" and meta["device"] == "cpu: C MuJoCo, 1 process"
+    assert len(samples) >= 1 and samples.simulated.any() and np.all(samples.num_draws == 2)
+    assert set(np.unique(samples.probability[samples.simulated]).tolist()) <= {0.0, 0.5, 1.0}
+    assert not np.any(samples.probability[~samples.geometric])
 
 
 class ConstantLabeller:

@@ -449,6 +449,27 @@ def test_c_on_the_labellers_own_scenes_gives_its_rollouts_verdicts(labeller, tow
     assert 0 < in_c[clear].mean() < 1, "the scene needs stable and unstable cells off the edge"
 
 
+def test_c_labeller_labels_as_the_mjx_labeller_does_on_its_draws(tower, tower_labels):
+    # physics.CLabeller: the same plan, scenes and draws, C MuJoCo in a process pool; whole-length
+    # rollouts (the MJX labeller here stops early), so only the knife edge may differ.
+    c_labeller = physics.CLabeller(ENV, CONFIG, NOISY, workers=2)
+    c_labels = label_one(c_labeller, KEY, tower)
+    np.testing.assert_array_equal(np.asarray(c_labels.simulated), np.asarray(tower_labels.simulated))
+    assert c_labels.num_draws == CONFIG.num_draws
+    cells = np.argwhere(np.asarray(tower_labels.simulated[0]))
+    in_c, in_mjx = (np.asarray(l.probability[0])[cells[:, 0], cells[:, 1]] for l in (c_labels, tower_labels))
+    clear = ~knife_edge(tower.heightmap, BRICK_DIMS, cells)
+    mismatch = cells[clear & (in_c != in_mjx)]
+    assert len(mismatch) == 0, f"C and MJX labellers disagree off the knife edge at {mismatch.tolist()}"
+    assert 0 < in_c[clear].mean() < 1 and clear.sum() >= 30
+    np.testing.assert_array_equal(np.asarray(c_labels.hard), np.asarray(c_labels.probability) >= CONFIG.hard_threshold)
+    # One process or two: the same labels (each rollout's draw is fixed by key, pair and cell).
+    alone = label_one(physics.CLabeller(ENV, CONFIG, NOISY, workers=1), KEY, tower)
+    np.testing.assert_array_equal(np.asarray(alone.probability), np.asarray(c_labels.probability))
+    with pytest.raises(ValueError, match="workers must be an integer in 1..1024"):
+        physics.CLabeller(ENV, CONFIG, NOISY, workers=0)
+
+
 def test_same_key_same_labels_and_other_keys_other_draws(labeller, tower, tower_labels):
     again = label_one(labeller, KEY, tower)
     for field in ("probability", "hard", "simulated"):
