@@ -32,10 +32,23 @@ def _check_engine(args: argparse.Namespace) -> None:
 
 
 def _engine_workers(args: argparse.Namespace) -> int:
-    """--engine c's processes: --workers, or every CPU core."""
-    import os
+    """--engine c's processes: --workers, or every CPU core this process may use."""
+    from palletjax.physics import usable_cores
 
-    return args.workers or os.cpu_count() or 1
+    return args.workers or usable_cores()
+
+
+def _devices(stored: str | None, added: str) -> str:
+    """The devices of pooled draws, each named once, joined with ' + '."""
+    known = stored.split(" + ") if stored else []
+    return " + ".join(known + [added] * (added not in known))
+
+
+def _pooled(stored: str, added: str) -> str:
+    """What labels pooled from draws of `stored` and `added` were made by: 'mjx', 'c', or both joined
+    with '+' in a fixed order ('mjx+c'); either side may itself be such a join."""
+    parts = set(stored.split("+")) | set(added.split("+"))
+    return "+".join(sorted(parts, key=lambda part: (part != "mjx", part)))
 
 
 def _engine_device(args: argparse.Namespace) -> str:
@@ -218,13 +231,16 @@ def collect(args: argparse.Namespace) -> int:
         written[0] += store.append(samples, config, {**meta, "batch": batch,
                                                      "seconds_since_start": time.perf_counter() - start})
 
-    with tqdm(total=args.states, desc=f"collect {args.policy}", unit="state") as bar:
-        samples = dataset.collect(
-            jax.random.key(args.seed), env, planner, args.states, labeller, source=args.policy,
-            iteration=args.iteration, seed=args.seed, orientations=orientations,
-            episodes_per_batch=args.episodes_per_batch, states_per_episode=args.states_per_episode,
-            progress=bar.update, on_batch=write, stored=stored,
-        )
+    try:
+        with tqdm(total=args.states, desc=f"collect {args.policy}", unit="state") as bar:
+            samples = dataset.collect(
+                jax.random.key(args.seed), env, planner, args.states, labeller, source=args.policy,
+                iteration=args.iteration, seed=args.seed, orientations=orientations,
+                episodes_per_batch=args.episodes_per_batch, states_per_episode=args.states_per_episode,
+                progress=bar.update, on_batch=write, stored=stored,
+            )
+    finally:
+        labeller.close()  # C's worker processes
     elapsed = time.perf_counter() - start
     written = written[0]
     meta["seconds"] = elapsed
@@ -313,30 +329,34 @@ def relabel(args: argparse.Namespace) -> int:
     key = dataset.relabel_key(args.seed)
     device = _engine_device(args)
     start, written, rollouts, summary = time.perf_counter(), 0, 0, []
-    with tqdm(total=len(source), desc="relabel", unit="sample") as bar:
-        bar.update(len(source) - sum(int(entry["num_samples"]) for _, entry, *_ in tasks))  # done before
-        for number, entry, meta, env_config, physics_config in tasks:
-            arrays = source.read_shard(entry)
-            labeller = labeller_for(env_config, physics_config)
-            samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
-            # The shard's checksum keys its draws too: relabelling a relabelled shard with the same
-            # seed draws afresh, so pooled draws never repeat.
-            shard_key = jax.random.fold_in(jax.random.fold_in(key, number), int(entry["sha256"][:8], 16))
-            relabelled = dataset.relabel(shard_key, samples, labeller, env_config, add=args.add,
-                                         pairs_per_call=args.pairs_per_call, progress=bar.update,
-                                         cells_checked=args.add)  # checked above, before any physics
-            rollouts += int(samples.simulated.sum()) * args.draws
-            info = {**wanted, "shard": entry["file"], "draws_total": sorted(set(relabelled.num_draws.tolist())),
-                    "device": device}
-            # Records from before engines were named: the last replacing relabel's engine, or else MJX.
-            stored_engine = meta.get("engine") or next(
-                (record.get("engine", "mjx") for record in reversed(history_of(meta)) if not record.get("add")), "mjx")
-            engine = (args.engine if not args.add or stored_engine == args.engine
-                      else f"{stored_engine}+{args.engine}")  # pooled draws of both engines
-            written += target.append(relabelled, env_config, {
-                **meta, "physics": dataclasses.asdict(physics_config), "engine": engine,
-                "relabel": [*history_of(meta), info]})
-            summary.append(dataset.summarize(relabelled))
+    try:
+        with tqdm(total=len(source), desc="relabel", unit="sample") as bar:
+            bar.update(len(source) - sum(int(entry["num_samples"]) for _, entry, *_ in tasks))  # done before
+            for number, entry, meta, env_config, physics_config in tasks:
+                arrays = source.read_shard(entry)
+                labeller = labeller_for(env_config, physics_config)
+                samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
+                # The shard's checksum keys its draws too: relabelling a relabelled shard with the same
+                # seed draws afresh, so pooled draws never repeat.
+                shard_key = jax.random.fold_in(jax.random.fold_in(key, number), int(entry["sha256"][:8], 16))
+                relabelled = dataset.relabel(shard_key, samples, labeller, env_config, add=args.add,
+                                             pairs_per_call=args.pairs_per_call, progress=bar.update,
+                                             cells_checked=args.add)  # checked above, before any physics
+                rollouts += int(samples.simulated.sum()) * args.draws
+                info = {**wanted, "shard": entry["file"], "draws_total": sorted(set(relabelled.num_draws.tolist())),
+                        "device": device}
+                # Records from before engines were named: the last replacing relabel's engine, or else MJX.
+                stored_engine = meta.get("engine") or next(
+                    (record.get("engine", "mjx") for record in reversed(history_of(meta)) if not record.get("add")), "mjx")
+                made_by = ({"engine": _pooled(stored_engine, args.engine), "device": _devices(meta.get("device"), device)}
+                           if args.add else {"engine": args.engine, "device": device})
+                written += target.append(relabelled, env_config, {
+                    **meta, "physics": dataclasses.asdict(physics_config), **made_by,
+                    "relabel": [*history_of(meta), info]})
+                summary.append(dataset.summarize(relabelled))
+    finally:
+        for labeller in labellers.values():
+            labeller.close()  # C's worker processes
     elapsed = time.perf_counter() - start
     draws = sorted(set(target.load().num_draws.tolist())) if len(target) else []
     print(f"relabel {args.data} -> {args.out}: {written} samples written ({len(target)} in {args.out}), "

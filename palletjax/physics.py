@@ -22,12 +22,12 @@ Quaternions are (w, x, y, z).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
-import itertools
 import multiprocessing
 import os
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -940,6 +940,7 @@ class _CellLabeller:
 
     env_config: EnvConfig
     config: PhysicsConfig
+    _plan: Callable[[EnvState, jax.Array], CellPlan]  # (P, ...) states, (P, 3) dims -> CellPlan of (P, L, W)
 
     def label(self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array) -> Labels:
         """Args:
@@ -967,6 +968,9 @@ class _CellLabeller:
         count = _check_pairs(states, dims)
         states, dims = _pad_pairs((states, jnp.asarray(dims, jnp.int32)), count)
         return jax.tree.map(lambda leaf: leaf[:count], self._plan(states, dims))
+
+    def close(self) -> None:
+        """Release what the engine holds between calls: C's worker processes; MJX holds none."""
 
     def _checked_cells(self, states: EnvState, dims, masses, pair, cell) -> tuple[int, np.ndarray, np.ndarray]:
         """(P, pair (M,) int32, flat cell (M,) int32), or ValueError naming what is out of range."""
@@ -1374,58 +1378,114 @@ def local_reference_stability(scenes: Scene, config: PhysicsConfig) -> np.ndarra
 
 
 def _local_reference_task(task: tuple[Scene, PhysicsConfig]) -> np.ndarray:
+    """A pool task: (R,) bool stable for a Scene of (R, F or S, ...) NumPy leaves (`local_reference_stability`)."""
     return local_reference_stability(*task)
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity, which containers and `taskset` narrow)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 class CLabeller(_CellLabeller):
     """Labels like `Labeller`, with C MuJoCo on CPU cores instead of MJX: the same plan (the same cells
-    decided by statics), the same local scenes and the same noise draws (`drawn_scenes`, under the same
-    key), each rollout run by `local_reference_stability` in a process pool of `workers`.
+    decided by statics), each cell in the same scene size (`free_tiers`) with the same boxes, and the
+    same noise draws (`drawn_scenes`, under the same key); each rollout run by
+    `local_reference_stability` in a process pool of `workers`, started at the first call that needs
+    it and kept until `close()` (or the end of a `with` block).
 
-    For machines without an accelerator: on 2 CPU cores it runs about 17x the rollouts of MJX on the
-    same cores (the README's "Physics labels"). Its rollouts run the whole `settle_time` (no early
-    exit), and C and MJX part on a few draws of the same scene (about 1 % of draws in the agreement
-    experiments), so labels from the two engines are close, not identical.
+    For machines without an accelerator (the README's "Without an accelerator" has its measured rate
+    on 2 cores). Its rollouts run the whole `settle_time` (no early exit), and C and MJX part on a
+    few draws of the same scene (about 1 % of draws in the agreement experiments), so labels from the
+    two engines are close, not identical.
     """
 
-    cells_per_task = 16  # cells of K draws per pool task; also the (padded) batch of `drawn_scenes`
+    cells_per_task = 16  # cells (of K draws each) per pool task: the batch of the jitted scene builder
+    tasks_in_flight_per_worker = 4  # tasks built ahead of the pool: bounds the scenes held in memory
 
     def __init__(self, env_config: EnvConfig, config: PhysicsConfig = PhysicsConfig(),
                  params: PhysicsParams = PhysicsParams(), workers: int | None = None):
         params.validate()
-        workers = (os.cpu_count() or 1) if workers is None else workers
+        workers = usable_cores() if workers is None else workers
         if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or not 1 <= workers <= 1024:
             raise ValueError(f"workers must be an integer in 1..1024 (processes running C MuJoCo), got {workers!r}")
         self.env_config, self.config, self.params, self.workers = env_config, config, params, int(workers)
+        self._pool = None
         self._plan = jax.jit(jax.vmap(lambda s, d: plan_cells(s, d, env_config, config)))
-        self._scenes = jax.jit(
-            lambda key, states, dims, masses, pair, cell: drawn_scenes(key, states, dims, masses, pair, cell,
-                                                                       env_config, config, params))
+        self._free_needed = jax.jit(
+            lambda states, dims, pair, cell: jax.vmap(
+                lambda p, c: _free_needed(jax.tree.map(lambda leaf: leaf[p], states), dims[p], c, env_config, config)
+            )(pair, cell)
+        )
+        # Per scene size, as the MJX labeller routes cells: the scenes of a (pair, cell) batch, all draws.
+        self._sized = {size: dataclasses.replace(config, max_free=size, free_tiers=()) for size in config.scene_sizes}
+        self._scenes = {
+            size: jax.jit(lambda key, states, dims, masses, pair, cell, sized=sized: drawn_scenes(
+                key, states, dims, masses, pair, cell, env_config, sized, params))
+            for size, sized in self._sized.items()
+        }
+
+    def close(self) -> None:
+        """Stop the worker processes (a later call starts new ones)."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool.join()
+            self._pool = None
+
+    def __enter__(self) -> "CLabeller":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _padded_batches(self, pair: np.ndarray, cell: np.ndarray):
+        """Yield (size, pair (cells_per_task,), cell (cells_per_task,)): consecutive pieces, zero-padded."""
+        width = self.cells_per_task
+        for begin in range(0, len(pair), width):
+            size = min(width, len(pair) - begin)
+            yield size, np.pad(pair[begin : begin + size], (0, width - size)), np.pad(cell[begin : begin + size],
+                                                                                     (0, width - size))
 
     def rollout_cells(self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array,
                       pair: np.ndarray, cell: np.ndarray) -> np.ndarray:
         """(M,) (pair index, flat cell) -> (M, K) bool stable, on `workers` processes."""
         count, pair, cell = self._checked_cells(states, dims, masses, pair, cell)
         draws = self.config.num_draws
+        stable = np.zeros((len(pair), draws), bool)
         if not len(pair):
-            return np.zeros((0, draws), bool)
+            return stable
         states, dims, masses = _pad_pairs((states, jnp.asarray(dims, jnp.int32), jnp.asarray(masses, jnp.float32)),
                                           count)
-        def tasks():  # built as the pool asks: a group of tasks in memory at a time, not all scenes
-            for size, pair_chunk, cell_chunk in _chunks(pair, cell, self.cells_per_task):
-                if len(pair_chunk) != self.cells_per_task:  # one shape for the jitted scene builder
-                    pair_chunk = np.pad(pair_chunk, (0, self.cells_per_task - len(pair_chunk)))
-                    cell_chunk = np.pad(cell_chunk, (0, self.cells_per_task - len(cell_chunk)))
-                scenes = self._scenes(key, states, dims, masses, jnp.asarray(pair_chunk), jnp.asarray(cell_chunk))
-                yield jax.tree.map(lambda leaf: np.asarray(leaf)[:size].reshape((size * draws,) + leaf.shape[2:]),
-                                   scenes), self.config
+        sizes = self.config.scene_sizes
+        needed = np.concatenate([np.asarray(self._free_needed(states, dims, jnp.asarray(p), jnp.asarray(c)))[:size]
+                                 for size, p, c in self._padded_batches(pair, cell)])
+        tier = np.searchsorted(np.asarray(sizes), np.minimum(needed, sizes[-1]))
 
-        results, group = [], 16 * self.workers
+        def tasks():  # (rows (n,), pool task) per batch of cells, each in its scene size
+            for index, free_bodies in enumerate(sizes):
+                rows = np.nonzero(tier == index)[0]
+                for begin in range(0, len(rows), self.cells_per_task):
+                    batch = rows[begin : begin + self.cells_per_task]
+                    size, p, c = next(self._padded_batches(pair[batch], cell[batch]))
+                    scenes = self._scenes[free_bodies](key, states, dims, masses, jnp.asarray(p), jnp.asarray(c))
+                    flat = jax.tree.map(lambda leaf: np.asarray(leaf)[:size].reshape((size * draws,) + leaf.shape[2:]),
+                                        scenes)
+                    yield batch, (flat, self._sized[free_bodies])
+
         if self.workers == 1:
-            results = [_local_reference_task(task) for task in tasks()]
-        else:
-            with multiprocessing.get_context("spawn").Pool(self.workers) as pool:
-                pending = tasks()
-                while chunk := list(itertools.islice(pending, group)):
-                    results += pool.map(_local_reference_task, chunk, chunksize=1)
-        return np.concatenate(results).reshape(len(pair), draws)
+            for batch, task in tasks():
+                stable[batch] = _local_reference_task(task).reshape(len(batch), draws)
+            return stable
+        if self._pool is None:
+            self._pool = multiprocessing.get_context("spawn").Pool(self.workers)
+        in_flight = collections.deque()  # (rows, AsyncResult), at most tasks_in_flight_per_worker per worker
+        for batch, task in tasks():
+            in_flight.append((batch, self._pool.apply_async(_local_reference_task, (task,))))
+            while len(in_flight) >= self.tasks_in_flight_per_worker * self.workers:
+                done, result = in_flight.popleft()
+                stable[done] = result.get().reshape(len(done), draws)
+        for done, result in in_flight:
+            stable[done] = result.get().reshape(len(done), draws)
+        return stable

@@ -552,6 +552,17 @@ def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
     assert record["engine"] == "c" and record["device"] == "cpu: C MuJoCo, 1 process"
     assert Dataset(str(tmp_path / "in_c")).shards[0]["meta"]["engine"] == "c"
     assert Dataset(str(tmp_path / "pooled")).shards[0]["meta"]["engine"] == "mjx"
+    # C's draws pooled into MJX's, then more of C's: the shards say both engines made them, once each.
+    for source, name in (("pooled", "pooled_c"), ("pooled_c", "pooled_cc")):
+        assert main(["relabel", "--data", str(tmp_path / source), "--out", str(tmp_path / name), "--draws", "2",
+                     "--seed", "6", "--add", "--engine", "c", "--workers", "1"]) == 0
+        meta = Dataset(str(tmp_path / name)).shards[0]["meta"]
+        assert meta["engine"] == "mjx+c" and meta["device"].endswith(" + cpu: C MuJoCo, 1 process")
+    assert np.all(Dataset(str(tmp_path / "pooled_cc")).load().num_draws == 8)
+    # A rerun into the C folder with the other engine would mix two labellings: refused, before physics.
+    assert main(["relabel", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "in_c"), "--draws", "2",
+                 "--seed", "5"]) == 2
+    assert "relabelled with" in capsys.readouterr().err
     assert json.load(open(tmp_path / "in_c.json"))["engine"] == "c"
 
 
@@ -590,6 +601,9 @@ class KeyedLabeller:
 
     def __init__(self, env_config, physics_config, devices=None):
         self.inner = FlatSupportLabeller(env_config)
+
+    def close(self) -> None:  # the CLI closes its labellers (C's worker processes)
+        pass
 
     def label(self, key, states, dims, masses) -> Labels:
         labels = self.inner.label(key, states, dims, masses)

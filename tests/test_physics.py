@@ -466,8 +466,35 @@ def test_c_labeller_labels_as_the_mjx_labeller_does_on_its_draws(tower, tower_la
     # One process or two: the same labels (each rollout's draw is fixed by key, pair and cell).
     alone = label_one(physics.CLabeller(ENV, CONFIG, NOISY, workers=1), KEY, tower)
     np.testing.assert_array_equal(np.asarray(alone.probability), np.asarray(c_labels.probability))
+    # Three pairs (padded to four for the plan): pair 0 draws as alone; pair 2, the same scene, its own
+    # draws, so it differs on the knife edge only.
+    with physics.CLabeller(ENV, CONFIG, NOISY, workers=2) as c_labeller:
+        three = c_labeller.label(KEY, stack([tower, bridge_scene(), tower]), jnp.asarray([BRICK_DIMS] * 3),
+                                 jnp.asarray([BRICK_MASS] * 3))
+    np.testing.assert_array_equal(np.asarray(three.probability[0]), np.asarray(c_labels.probability[0]))
+    third = np.asarray(three.probability[2])[cells[:, 0], cells[:, 1]]
+    np.testing.assert_array_equal(third[clear], in_c[clear])
     with pytest.raises(ValueError, match="workers must be an integer in 1..1024"):
         physics.CLabeller(ENV, CONFIG, NOISY, workers=0)
+
+
+def test_c_labeller_routes_cells_to_scene_sizes_and_labels_as_one_size_does():
+    """As the MJX labeller's tiers (test_scene_tiers_label_as_one_scene_size_does): each cell in the
+    smallest scene that holds its free boxes, with the labels of the full-size scene."""
+    tower = build((CUBE, 5, 5, TOWER_MASS))
+    states = jax.tree.map(lambda leaf: jnp.asarray(leaf)[None], tower)
+    dims, masses = jnp.asarray([[4, 4, 4]]), jnp.asarray([BRICK_MASS])
+    one_size = PhysicsConfig(max_free=2, max_static=1, settle_time=0.3, num_draws=1, skip_floor=False,
+                             free_tiers=(), free_neighbours=False)
+    tiered = dataclasses.replace(one_size, free_tiers=(1,))
+    cells = np.array([[0, 0], [12, 0], [6, 6], [2, 6], [4, 6]])  # floor, floor, on the tower, overhangs
+    pair, flat = np.zeros(len(cells), np.int32), cells[:, 0] * ENV.pallet_width + cells[:, 1]
+    labeller = physics.CLabeller(ENV, tiered, QUIET, workers=1)
+    needed = np.asarray(labeller._free_needed(states, dims, jnp.asarray(pair), jnp.asarray(flat)))
+    assert set(needed.tolist()) == {1, 2}, needed  # both scene sizes are used
+    expected = physics.CLabeller(ENV, one_size, QUIET, workers=1).rollout_cells(KEY, states, dims, masses, pair, flat)
+    np.testing.assert_array_equal(labeller.rollout_cells(KEY, states, dims, masses, pair, flat), expected)
+    assert expected.any() and not expected.all()
 
 
 def test_same_key_same_labels_and_other_keys_other_draws(labeller, tower, tower_labels):
