@@ -77,7 +77,7 @@ def _add_engine_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--devices", type=int, default=None,
                         help="--engine mjx: accelerators to shard the labelling over (default: all visible)")
     parser.add_argument("--workers", type=int, default=None,
-                        help="--engine c: processes running C MuJoCo (default: every CPU core)")
+                        help="--engine c: processes running C MuJoCo (default: every CPU core this process may use)")
 
 
 def _add_env_arguments(parser: argparse.ArgumentParser) -> None:
