@@ -27,7 +27,7 @@ import dataclasses
 import functools
 import multiprocessing
 import os
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -934,13 +934,30 @@ class Labels(NamedTuple):
 
 
 class _CellLabeller:
-    """What the MJX and C labellers share: the plan (`plan_cells`: which cells need simulating) and the
-    labels made from it by the subclass's `rollout_cells(key, states, dims, masses, pair, cell) -> (M, K)`,
-    its engine. Subclasses set `env_config`, `config` and `_plan` (the jitted, vmapped `plan_cells`)."""
+    """What the MJX and C labellers share: the plan (`plan_cells`: which cells need simulating), the
+    scene size of each simulated cell, and the labels made from them by the subclass's
+    `rollout_cells(key, states, dims, masses, pair, cell) -> (M, K)`, its engine."""
 
-    env_config: EnvConfig
-    config: PhysicsConfig
-    _plan: Callable[[EnvState, jax.Array], CellPlan]  # (P, ...) states, (P, 3) dims -> CellPlan of (P, L, W)
+    def __init__(self, env_config: EnvConfig, config: PhysicsConfig, params: PhysicsParams):
+        params.validate()
+        self.env_config, self.config, self.params = env_config, config, params
+        self._plan = jax.jit(jax.vmap(lambda s, d: plan_cells(s, d, env_config, config)))
+        self._free_needed = jax.jit(
+            lambda states, dims, pair, cell: jax.vmap(
+                lambda p, c: _free_needed(jax.tree.map(lambda leaf: leaf[p], states), dims[p], c, env_config, config)
+            )(pair, cell)
+        )
+        # Each scene size's config: each cell goes to the smallest scene that holds its free boxes.
+        self._sized = {size: dataclasses.replace(config, max_free=size, free_tiers=()) for size in config.scene_sizes}
+
+    def _scene_tiers(self, states: EnvState, dims: jax.Array, pair: np.ndarray, cell: np.ndarray) -> np.ndarray:
+        """(M,) int: each (pair, flat cell)'s index into `config.scene_sizes`; states and dims padded."""
+        sizes = self.config.scene_sizes
+        if len(sizes) == 1 or not len(pair):
+            return np.zeros(len(pair), np.int64)
+        needed = [np.asarray(self._free_needed(states, dims, jnp.asarray(p), jnp.asarray(c)))[:size]
+                  for size, p, c in _chunks(pair, cell, self.config.max_rollouts_per_call)]
+        return np.searchsorted(np.asarray(sizes), np.minimum(np.concatenate(needed), sizes[-1]))
 
     def label(self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array) -> Labels:
         """Args:
@@ -1007,22 +1024,18 @@ class Labeller(_CellLabeller):
         params: PhysicsParams = PhysicsParams(),
         devices: int | None = None,
     ):
-        params.validate()
         available = jax.devices()
         if devices is not None and not (1 <= devices <= len(available)):
             raise ValueError(f"devices must be in 1..{len(available)} (the visible devices), got {devices}")
-        self.env_config = env_config
-        self.config = config
-        self.params = params
+        super().__init__(env_config, config, params)
         self.mesh = jax.sharding.Mesh(np.asarray(available[: devices or len(available)]), ("cells",))
         self._cells_sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec("cells"))
         self._replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
-        self._plan = jax.jit(jax.vmap(lambda s, d: plan_cells(s, d, env_config, config)))
         # Per scene size: the rollouts' start, scene selection and draws (cheap to compile; its shapes
         # hold the pair count), and a segment of MJX steps with its check (expensive to compile; its
         # shapes hold only the batch width). PhysicsParams is an argument, not a constant, so new noise
-        # scales reuse them. Each cell goes to the smallest scene that holds its free carriers.
-        sized = {size: dataclasses.replace(config, max_free=size, free_tiers=()) for size in config.scene_sizes}
+        # scales reuse them.
+        sized = self._sized
         # Rollouts come out split over the devices like the cells they belong to (left to the compiler,
         # some leaves came back replicated), so the segments always see one input sharding.
         cells = self._cells_sharding
@@ -1037,11 +1050,6 @@ class Labeller(_CellLabeller):
         self._advance = {size: _compiled_advance(sized[size], cells) for size in sized}
         self._merge = jax.jit(_merge, out_shardings=cells, donate_argnums=0)
         self._take = jax.jit(lambda flight, index: jax.tree.map(lambda leaf: leaf[index], flight), out_shardings=cells)
-        self._free_needed = jax.jit(
-            lambda states, dims, pair, cell: jax.vmap(
-                lambda p, c: _free_needed(jax.tree.map(lambda leaf: leaf[p], states), dims[p], c, env_config, config)
-            )(pair, cell)
-        )
 
     def rollout_cells(
         self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array, pair: np.ndarray, cell: np.ndarray
@@ -1059,14 +1067,8 @@ class Labeller(_CellLabeller):
             (key, states, dims, masses, jax.tree.map(jnp.float32, self.params)),
         )
         stable = np.zeros((len(pair), self.config.num_draws), bool)
-        sizes = self.config.scene_sizes
-        if len(sizes) > 1 and len(pair):
-            needed = [np.asarray(self._free_needed(states, dims, jnp.asarray(p), jnp.asarray(c)))[:size]
-                      for size, p, c in _chunks(pair, cell, self.config.max_rollouts_per_call)]
-            tier = np.searchsorted(np.asarray(sizes), np.minimum(np.concatenate(needed), sizes[-1]))
-        else:
-            tier = np.zeros(len(pair), np.int64)
-        for index, size in enumerate(sizes):
+        tier = self._scene_tiers(states, dims, pair, cell)
+        for index, size in enumerate(self.config.scene_sizes):
             rows = np.nonzero(tier == index)[0]
             if len(rows):
                 stable[rows] = self._rollout_chunks(size, key, states, dims, masses, params, pair[rows], cell[rows])
@@ -1407,20 +1409,13 @@ class CLabeller(_CellLabeller):
 
     def __init__(self, env_config: EnvConfig, config: PhysicsConfig = PhysicsConfig(),
                  params: PhysicsParams = PhysicsParams(), workers: int | None = None):
-        params.validate()
         workers = usable_cores() if workers is None else workers
         if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or not 1 <= workers <= 1024:
             raise ValueError(f"workers must be an integer in 1..1024 (processes running C MuJoCo), got {workers!r}")
-        self.env_config, self.config, self.params, self.workers = env_config, config, params, int(workers)
+        super().__init__(env_config, config, params)
+        self.workers = int(workers)
         self._pool = None
-        self._plan = jax.jit(jax.vmap(lambda s, d: plan_cells(s, d, env_config, config)))
-        self._free_needed = jax.jit(
-            lambda states, dims, pair, cell: jax.vmap(
-                lambda p, c: _free_needed(jax.tree.map(lambda leaf: leaf[p], states), dims[p], c, env_config, config)
-            )(pair, cell)
-        )
-        # Per scene size, as the MJX labeller routes cells: the scenes of a (pair, cell) batch, all draws.
-        self._sized = {size: dataclasses.replace(config, max_free=size, free_tiers=()) for size in config.scene_sizes}
+        # Per scene size: the scenes of a batch of (pair, cell), all draws.
         self._scenes = {
             size: jax.jit(lambda key, states, dims, masses, pair, cell, sized=sized: drawn_scenes(
                 key, states, dims, masses, pair, cell, env_config, sized, params))
@@ -1440,14 +1435,6 @@ class CLabeller(_CellLabeller):
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _padded_batches(self, pair: np.ndarray, cell: np.ndarray):
-        """Yield (size, pair (cells_per_task,), cell (cells_per_task,)): consecutive pieces, zero-padded."""
-        width = self.cells_per_task
-        for begin in range(0, len(pair), width):
-            size = min(width, len(pair) - begin)
-            yield size, np.pad(pair[begin : begin + size], (0, width - size)), np.pad(cell[begin : begin + size],
-                                                                                     (0, width - size))
-
     def rollout_cells(self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array,
                       pair: np.ndarray, cell: np.ndarray) -> np.ndarray:
         """(M,) (pair index, flat cell) -> (M, K) bool stable, on `workers` processes."""
@@ -1458,18 +1445,16 @@ class CLabeller(_CellLabeller):
             return stable
         states, dims, masses = _pad_pairs((states, jnp.asarray(dims, jnp.int32), jnp.asarray(masses, jnp.float32)),
                                           count)
-        sizes = self.config.scene_sizes
-        needed = np.concatenate([np.asarray(self._free_needed(states, dims, jnp.asarray(p), jnp.asarray(c)))[:size]
-                                 for size, p, c in self._padded_batches(pair, cell)])
-        tier = np.searchsorted(np.asarray(sizes), np.minimum(needed, sizes[-1]))
+        tier = self._scene_tiers(states, dims, pair, cell)
 
         def tasks():  # (rows (n,), pool task) per batch of cells, each in its scene size
-            for index, free_bodies in enumerate(sizes):
+            for index, free_bodies in enumerate(self.config.scene_sizes):
                 rows = np.nonzero(tier == index)[0]
                 for begin in range(0, len(rows), self.cells_per_task):
                     batch = rows[begin : begin + self.cells_per_task]
-                    size, p, c = next(self._padded_batches(pair[batch], cell[batch]))
-                    scenes = self._scenes[free_bodies](key, states, dims, masses, jnp.asarray(p), jnp.asarray(c))
+                    size, pad = len(batch), (0, self.cells_per_task - len(batch))  # one shape for the jitted builder
+                    scenes = self._scenes[free_bodies](key, states, dims, masses, jnp.asarray(np.pad(pair[batch], pad)),
+                                                       jnp.asarray(np.pad(cell[batch], pad)))
                     flat = jax.tree.map(lambda leaf: np.asarray(leaf)[:size].reshape((size * draws,) + leaf.shape[2:]),
                                         scenes)
                     yield batch, (flat, self._sized[free_bodies])
