@@ -607,3 +607,34 @@ def test_mask_pipeline_trains_and_scores_data_labelled_elsewhere(tmp_path):
             assert report["model"]["extra_inputs"] == extra and report["symmetries"] == symmetries
     assert json.load(open(out / "pipeline-train-mask.json"))["collections"] == []
 
+
+
+@pytest.mark.timeout(600)
+def test_mask_pipeline_collects_with_c_mujoco(tmp_path):
+    """`--engine c`: both splits labelled by C MuJoCo on one worker process, each shard and the
+    summary saying so; held-out samples are other episodes than training's, with K = --eval-draws."""
+    pipeline = load_experiment("mask_pipeline")
+    out = tmp_path / "pipeline"
+    assert pipeline.main(["--out", str(out), "--collect", "train", "eval", "--skip-train", "--train-states", "1",
+                          "--eval-states", "1", "--train-draws", "1", "--eval-draws", "2", "--orientations", "0",
+                          "--max-free", "1", "--max-static", "1", "--engine", "c", "--workers", "1"]) == 0
+    summary = json.load(open(out / "pipeline-train-eval.json"))
+    assert summary["engine"] == "c" and summary["device"] == "cpu: C MuJoCo, 1 process"
+    assert [(row["split"], row["policy"]) for row in summary["collections"]] == [
+        (split, policy) for split in ("train", "eval") for policy in pipeline.POLICIES]
+    for split, draws in (("train", 1), ("eval", 2)):
+        store = dataset.Dataset(str(out / split))
+        assert {shard["meta"]["engine"] for shard in store.shards} == {"c"}
+        samples = store.load()
+        assert np.all(samples.num_draws == draws) and not np.any(samples.probability[~samples.geometric])
+    assert sum(row["simulated_cells"] for row in summary["collections"]) > 0  # physics did run
+    train, held_out = dataset.Dataset(str(out / "train")).load(), dataset.Dataset(str(out / "eval")).load()
+    assert not set(zip(train.source.tolist(), train.seed.tolist())) & set(zip(held_out.source.tolist(),
+                                                                                held_out.seed.tolist()))
+
+
+def test_mask_pipeline_refuses_workers_for_mjx(tmp_path):
+    pipeline = load_experiment("mask_pipeline")
+    with pytest.raises(SystemExit, match="--workers is for --engine c"):
+        pipeline.main(["--out", str(tmp_path), "--engine", "mjx", "--workers", "2"])
+    assert not os.path.exists(tmp_path / "train")  # refused before any labelling
