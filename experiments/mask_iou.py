@@ -149,25 +149,18 @@ class Reference(NamedTuple):
 def load_samples(data: list[str], split: str, fraction: float | None, default_height: int, exclude_seen: list[str],
                  max_samples: int | None, seed: int) -> tuple[dataset.Samples, int, int]:
     """The samples to score, their height limit and how many were dropped as seen in training (in
-    --exclude-seen, and for the validation split in its own folder's training split)."""
-    parts, heights, excluded = [], set(), 0
-    for folder in data:
-        store = dataset.Dataset(folder)
-        samples = store.load()
-        if samples is None:
-            continue
-        heights.add(store.height_limit or default_height)
-        if split == "validation":  # as train-mask does: inputs the training split holds are not held out
-            part, shared = dataset.held_out_validation(samples, fraction)
-            excluded += shared
-        else:
-            part = samples if split == "all" else dataset.split(samples, split, fraction)
-        parts.append(part)
-    samples = dataset.concatenate(parts) if parts else None
+    --exclude-seen, and for the validation split in the training split of the folders pooled)."""
+    try:  # one pallet: grid, box count and height limit
+        samples, height_limit = dataset.load_folders(data)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
+    excluded = 0
+    if samples is not None and split == "validation":  # as train-mask does, over the same folders pooled:
+        samples, excluded = dataset.held_out_validation(samples, fraction)  # inputs training holds are dropped
+    elif samples is not None and split != "all":
+        samples = dataset.split(samples, split, fraction)
     if samples is None or len(samples) == 0:
         raise SystemExit(f"no {split} samples in {data}")
-    if len(heights) != 1:
-        raise SystemExit(f"the datasets have different height limits {sorted(heights)}")
     if exclude_seen:
         seen = set()
         for folder in exclude_seen:
@@ -181,8 +174,7 @@ def load_samples(data: list[str], split: str, fraction: float | None, default_he
             raise SystemExit(f"every sample of {data} is in {exclude_seen}")
     if max_samples is not None and len(samples) > max_samples:
         samples = samples.take(np.random.default_rng(seed).choice(len(samples), max_samples, replace=False))
-    (height_limit,) = heights
-    return samples, height_limit, excluded
+    return samples, height_limit or default_height, excluded
 
 
 def errors_by_label_count(probability: np.ndarray, num_draws: np.ndarray, labels: np.ndarray,

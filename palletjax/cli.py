@@ -382,15 +382,14 @@ def train_mask(args: argparse.Namespace) -> int:
     from palletjax import dataset, mask_model
     from palletjax.io import atomic_write_json
 
-    store = dataset.Dataset(args.data)
-    samples = store.load()
+    samples, height_limit = dataset.load_folders(args.data)  # several folders: their samples pooled
     if samples is None:
-        raise ValueError(f"--data {args.data} holds no samples")
+        raise ValueError(f"--data {' '.join(args.data)} holds no samples")
     train_samples = dataset.split(samples, "train", args.validation_fraction)
     # validation keeps only inputs the training split lacks, so early stopping is not flattered
     validation_samples, shared = dataset.held_out_validation(samples, args.validation_fraction)
     length, width = samples.grid
-    model_config = mask_model.MaskModelConfig(length, width, store.height_limit or args.height_limit,
+    model_config = mask_model.MaskModelConfig(length, width, height_limit or args.height_limit,
                                               features=tuple(args.features), extra_inputs=tuple(args.extra_inputs),
                                               # K for the extra planes: the data's longest box side, so the
                                               # model can mask every orientation of its boxes
@@ -399,14 +398,16 @@ def train_mask(args: argparse.Namespace) -> int:
     train_config = mask_model.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr,
                                           patience=args.patience, positive_weight=args.positive_weight,
                                           seed=args.seed, augment=args.augment, lr_schedule=args.lr_schedule)
-    print(f"data={args.data}: {len(train_samples)} train / {len(validation_samples)} validation samples "
+    print(f"data={' '.join(args.data)}: {len(train_samples)} train / {len(validation_samples)} validation samples "
           f"(split by episode; {shared} validation samples whose input training holds dropped), "
           f"grid {length}x{width}, H={model_config.height_limit}")
     if not len(validation_samples):
         print("  warning: no validation samples: early stopping and the best epoch go by training loss")
     model = mask_model.MaskModel(model_config)
+    folders = [os.path.abspath(folder) for folder in args.data]
     result = mask_model.train(model, train_samples, validation_samples, train_config, checkpoint_dir=args.out,
-                              extra_config={"data": os.path.abspath(args.data),
+                              # one folder as a path, as runs before several were allowed recorded it
+                              extra_config={"data": folders[0] if len(folders) == 1 else folders,
                                             "validation_fraction": args.validation_fraction})
     report = {"best_epoch": result.best_epoch, "step": result.step, "stopped_early": result.stopped_early,
               "history": result.history, "model": model_config.to_json(),
@@ -477,7 +478,9 @@ def build_parser() -> argparse.ArgumentParser:
     relabel_parser.set_defaults(handler=relabel)
 
     train_mask_parser = commands.add_parser("train-mask", help="train the U-Net stability mask on a dataset")
-    train_mask_parser.add_argument("--data", required=True, help="dataset folder written by `collect`")
+    train_mask_parser.add_argument("--data", required=True, nargs="+",
+                                   help="dataset folders written by `collect` (several: their samples pooled, "
+                                        "as DAgger aggregates its iterations' datasets)")
     train_mask_parser.add_argument("--out", required=True, help="run folder: checkpoints, metrics.json; resumed")
     train_mask_parser.add_argument("--epochs", type=int, default=30)
     train_mask_parser.add_argument("--batch-size", type=int, default=64)

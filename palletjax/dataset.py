@@ -31,7 +31,7 @@ import json
 import os
 import re
 from types import SimpleNamespace
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -218,6 +218,24 @@ def without_inputs(samples: Samples, seen: set) -> tuple[Samples, int]:
     """(the samples whose `model_input_keys` are not in `seen`, how many were dropped)."""
     keep = np.asarray([key not in seen for key in model_input_keys(samples)], bool)
     return samples.take(np.nonzero(keep)[0]), int((~keep).sum())
+
+
+def load_folders(folders: Sequence[str]) -> tuple[Samples | None, int | None]:
+    """Every sample of several dataset folders (the datasets of DAgger's iterations, say) as one
+    Samples, and their height limit H (None if none records it); None for no samples at all.
+
+    Raises ValueError naming the folders when they differ in grid, box count or height limit:
+    samples of two pallets cannot train one network.
+    """
+    stores = [Dataset(folder) for folder in folders]
+    for field in ("grid", "max_boxes", "height_limit"):
+        values = {folder: store.index.get(field) for folder, store in zip(folders, stores)
+                  if store.index.get(field) is not None}
+        if len({json.dumps(value) for value in values.values()}) > 1:
+            raise ValueError(f"the dataset folders differ in {field}: {values}")
+    parts = [samples for samples in (store.load() for store in stores) if samples is not None]
+    heights = {store.height_limit for store in stores if store.height_limit is not None}
+    return (concatenate(parts) if parts else None), (heights.pop() if heights else None)
 
 
 def held_out_validation(samples: Samples, validation_fraction: float = 0.1) -> tuple[Samples, int]:

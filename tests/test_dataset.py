@@ -113,6 +113,20 @@ def test_appends_accumulate_and_deduplicate_across_appends(tmp_path):
     assert_samples_equal(Dataset(str(tmp_path)).load(), both)
 
 
+def test_load_folders_pools_datasets_of_one_pallet_and_refuses_two(tmp_path):
+    first, second = synthetic(3, seed=1), synthetic(2, seed=2, iteration=1)
+    small, large = GRID_CONFIG, dataclasses.replace(GRID_CONFIG, height_limit=9)
+    Dataset(str(tmp_path / "a")).append(first, small)
+    Dataset(str(tmp_path / "b")).append(second, small)
+    pooled, height = dataset.load_folders([str(tmp_path / "a"), str(tmp_path / "b"), str(tmp_path / "empty")])
+    assert height == GRID_CONFIG.height_limit
+    assert_samples_equal(pooled, dataset.concatenate([first, second]))
+    assert dataset.load_folders([str(tmp_path / "empty")]) == (None, None)
+    Dataset(str(tmp_path / "c")).append(synthetic(1, seed=3), large)
+    with pytest.raises(ValueError, match="differ in height_limit"):
+        dataset.load_folders([str(tmp_path / "a"), str(tmp_path / "c")])
+
+
 def test_duplicates_within_an_append_are_dropped():
     samples = synthetic(3)
     doubled = dataset.concatenate([samples, samples.take(np.array([4, 0]))])

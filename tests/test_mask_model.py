@@ -584,6 +584,33 @@ def test_mask_iou_places_each_error_in_its_labels_count_bin():
     assert summary["elsewhere"]["oracle_errors"] is None  # a bin without the oracle's figure
 
 
+def test_train_mask_pools_several_data_folders(tmp_path, capsys):
+    """`--data A B`: the two folders' samples are one training set (as DAgger pools its iterations'
+    datasets): the same split, network and metrics as the one folder holding both; the folders are
+    recorded, and resuming with one of them only is refused."""
+    scenes = hand_built_scenes(8, seed=2).replace(episode=np.arange(8) * 7)
+    first, second, both = str(tmp_path / "first"), str(tmp_path / "second"), str(tmp_path / "both")
+    dataset.Dataset(first).append(scenes.take(np.arange(5)), SCENE_CONFIG)
+    dataset.Dataset(second).append(scenes.take(np.arange(5, 8)), SCENE_CONFIG)
+    dataset.Dataset(both).append(scenes, SCENE_CONFIG)
+    # The network, learning rate and batch size of the train-mask test: its compiled steps are reused.
+    common = ["--epochs", "1", "--batch-size", "2", "--features", "16", "32", "--lr", "3e-3",
+              "--validation-fraction", "0.3"]
+    pooled_run, single_run = str(tmp_path / "pooled"), str(tmp_path / "single")
+    assert main(["train-mask", "--data", first, second, "--out", pooled_run, *common]) == 0
+    assert main(["train-mask", "--data", both, "--out", single_run, *common]) == 0
+    pooled, single = (json.load(open(os.path.join(run, "metrics.json"))) for run in (pooled_run, single_run))
+    for report in (pooled, single):
+        for record in report["history"]:
+            record.pop("train/samples_per_second")  # a timing
+    assert pooled["history"] == single["history"] and pooled["validation"] == single["validation"]
+    assert checkpoint.Checkpointer(pooled_run).restore_config()["extra"]["data"] == [
+        os.path.abspath(first), os.path.abspath(second)]
+    capsys.readouterr()
+    assert main(["train-mask", "--data", first, "--out", pooled_run, *common[:-2]]) == 2
+    assert "trained with other settings or data" in capsys.readouterr().err
+
+
 def test_mask_pipeline_trains_and_scores_data_labelled_elsewhere(tmp_path):
     """`--collect` with no split: both runs (4 planes, and extra planes) train on OUT/train and are
     scored on OUT/eval, minus the held-out samples whose heightmap and box the training data holds."""
