@@ -224,9 +224,13 @@ def load_folders(folders: Sequence[str]) -> tuple[Samples | None, int | None]:
     """Every sample of several dataset folders (the datasets of DAgger's iterations, say) as one
     Samples, and their height limit H (None if none records it); None for no samples at all.
 
-    Raises ValueError naming the folders when they differ in grid, box count or height limit:
-    samples of two pallets cannot train one network.
+    Raises ValueError naming the folders when they differ in grid, box count or height limit
+    (samples of two pallets cannot train one network), or when one is given twice.
     """
+    real = [os.path.realpath(folder) for folder in folders]
+    repeated = sorted({folder for folder, path in zip(folders, real) if real.count(path) > 1})
+    if repeated:  # its samples would count twice
+        raise ValueError(f"dataset folders given more than once: {repeated}")
     stores = [Dataset(folder) for folder in folders]
     for field in ("grid", "max_boxes", "height_limit"):
         values = {folder: store.index.get(field) for folder, store in zip(folders, stores)

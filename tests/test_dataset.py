@@ -125,6 +125,8 @@ def test_load_folders_pools_datasets_of_one_pallet_and_refuses_two(tmp_path):
     Dataset(str(tmp_path / "c")).append(synthetic(1, seed=3), large)
     with pytest.raises(ValueError, match="differ in height_limit"):
         dataset.load_folders([str(tmp_path / "a"), str(tmp_path / "c")])
+    with pytest.raises(ValueError, match="given more than once"):
+        dataset.load_folders([str(tmp_path / "a"), str(tmp_path / "b"), str(tmp_path / "a") + "/"])
 
 
 def test_duplicates_within_an_append_are_dropped():
