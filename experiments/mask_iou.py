@@ -153,7 +153,7 @@ def load_samples(data: list[str], split: str, fraction: float | None, default_he
     try:  # one pallet: grid, box count and height limit
         samples, height_limit = dataset.load_folders(data)
     except ValueError as error:
-        raise SystemExit(str(error)) from None
+        raise SystemExit(f"--data: {error}") from None
     excluded = 0
     if samples is not None and split == "validation":  # as train-mask does, over the same folders pooled:
         samples, excluded = dataset.held_out_validation(samples, fraction)  # inputs training holds are dropped

@@ -29,6 +29,10 @@ def _check_engine(args: argparse.Namespace) -> None:
         raise ValueError("--workers is for --engine c (the C MuJoCo processes); MJX shards over --devices")
     if args.engine == "c" and args.devices is not None:
         raise ValueError("--devices is for --engine mjx; C MuJoCo runs on --workers processes")
+    if args.devices is not None:
+        import jax
+
+        _check_ranges(args, {"devices": (1, len(jax.devices()))})  # the accelerators visible
 
 
 def _engine_workers(args: argparse.Namespace) -> int:
@@ -382,7 +386,10 @@ def train_mask(args: argparse.Namespace) -> int:
     from palletjax import dataset, mask_model
     from palletjax.io import atomic_write_json
 
-    samples, height_limit = dataset.load_folders(args.data)  # several folders: their samples pooled
+    try:  # several folders: their samples pooled
+        samples, height_limit = dataset.load_folders(args.data)
+    except ValueError as error:
+        raise ValueError(f"--data: {error}") from None
     if samples is None:
         raise ValueError(f"--data {' '.join(args.data)} holds no samples")
     train_samples = dataset.split(samples, "train", args.validation_fraction)

@@ -224,22 +224,35 @@ def load_folders(folders: Sequence[str]) -> tuple[Samples | None, int | None]:
     """Every sample of several dataset folders (the datasets of DAgger's iterations, say) as one
     Samples, and their height limit H (None if none records it); None for no samples at all.
 
-    Raises ValueError naming the folders when they differ in grid, box count or height limit
-    (samples of two pallets cannot train one network), or when one is given twice.
+    Raises ValueError, naming the folders, for a folder that is not a dataset (no index: a typo
+    would otherwise train on the others alone), for folders that differ in grid, box count or
+    height limit (samples of two pallets cannot train one network), and for a folder given twice or
+    folders sharing samples (a relabelled copy beside its source): those samples would count twice.
     """
+    if isinstance(folders, str):
+        raise TypeError("load_folders takes a sequence of folders, not one path")
+    missing = [folder for folder in folders if not os.path.exists(os.path.join(folder, INDEX_NAME))]
+    if missing:
+        raise ValueError(f"not a dataset (no {INDEX_NAME}): {missing}")
     real = [os.path.realpath(folder) for folder in folders]
     repeated = sorted({folder for folder, path in zip(folders, real) if real.count(path) > 1})
-    if repeated:  # its samples would count twice
+    if repeated:
         raise ValueError(f"dataset folders given more than once: {repeated}")
-    stores = [Dataset(folder) for folder in folders]
-    for field in ("grid", "max_boxes", "height_limit"):
-        values = {folder: store.index.get(field) for folder, store in zip(folders, stores)
-                  if store.index.get(field) is not None}
+    stores = [store for store in (Dataset(folder) for folder in folders) if store.shards]
+    for field in ("grid", "max_boxes", "height_limit"):  # folders holding samples all record each
+        values = {store.path: store.index.get(field) for store in stores}
         if len({json.dumps(value) for value in values.values()}) > 1:
             raise ValueError(f"the dataset folders differ in {field}: {values}")
-    parts = [samples for samples in (store.load() for store in stores) if samples is not None]
-    heights = {store.height_limit for store in stores if store.height_limit is not None}
-    return (concatenate(parts) if parts else None), (heights.pop() if heights else None)
+    seen: dict[str, str] = {}
+    for store in stores:
+        hashes = store.hashes()
+        shared = sorted({seen[h] for h in hashes if h in seen})
+        if shared:
+            raise ValueError(f"dataset folders {shared} and {store.path} hold the same samples (a relabelled "
+                             "copy beside its source?): pool one of them")
+        seen.update(dict.fromkeys(hashes, store.path))
+    parts = [store.load() for store in stores]
+    return (concatenate(parts) if parts else None), (stores[0].height_limit if stores else None)
 
 
 def held_out_validation(samples: Samples, validation_fraction: float = 0.1) -> tuple[Samples, int]:

@@ -64,6 +64,8 @@ def test_evaluate_writes_a_report_and_a_picture(tmp_path, capsys):
         (["relabel", "--data", "a", "--out", "b", "--workers", "2"], "--workers is for --engine c"),
         (["relabel", "--data", "a", "--out", "b", "--engine", "c", "--devices", "1"], "--devices is for --engine mjx"),
         (["collect", "--out", "unused", "--workers", "2"], "--workers is for --engine c"),
+        (["collect", "--out", "unused", "--devices", "0"], "--devices must be in 1.."),
+        (["relabel", "--data", "a", "--out", "b", "--devices", "999"], "--devices must be in 1.."),
         (["train-mask", "--data", "a", "--out", "b", "--seed", str(2**40)], "--seed must be in 0..4294967295"),
     ],
 )

@@ -115,18 +115,29 @@ def test_appends_accumulate_and_deduplicate_across_appends(tmp_path):
 
 def test_load_folders_pools_datasets_of_one_pallet_and_refuses_two(tmp_path):
     first, second = synthetic(3, seed=1), synthetic(2, seed=2, iteration=1)
-    small, large = GRID_CONFIG, dataclasses.replace(GRID_CONFIG, height_limit=9)
-    Dataset(str(tmp_path / "a")).append(first, small)
-    Dataset(str(tmp_path / "b")).append(second, small)
-    pooled, height = dataset.load_folders([str(tmp_path / "a"), str(tmp_path / "b"), str(tmp_path / "empty")])
+    Dataset(str(tmp_path / "a")).append(first, GRID_CONFIG)
+    Dataset(str(tmp_path / "b")).append(second, GRID_CONFIG)
+    folders = [str(tmp_path / name) for name in ("a", "b")]
+    pooled, height = dataset.load_folders(folders)
     assert height == GRID_CONFIG.height_limit
     assert_samples_equal(pooled, dataset.concatenate([first, second]))
-    assert dataset.load_folders([str(tmp_path / "empty")]) == (None, None)
-    Dataset(str(tmp_path / "c")).append(synthetic(1, seed=3), large)
-    with pytest.raises(ValueError, match="differ in height_limit"):
-        dataset.load_folders([str(tmp_path / "a"), str(tmp_path / "c")])
-    with pytest.raises(ValueError, match="given more than once"):
-        dataset.load_folders([str(tmp_path / "a"), str(tmp_path / "b"), str(tmp_path / "a") + "/"])
+    assert dataset.load_folders([]) == (None, None)
+    refused = {  # each before any sample is read
+        "not a dataset": [folders[0], str(tmp_path / "typo")],
+        "given more than once": [folders[0], folders[1], folders[0] + "/"],
+        "hold the same samples": [folders[0], folders[1], str(tmp_path / "copy")],
+        "differ in height_limit": [folders[0], str(tmp_path / "taller")],
+        "differ in grid": [folders[0], str(tmp_path / "wider")],
+    }
+    Dataset(str(tmp_path / "copy")).append(first.take(np.arange(2)), GRID_CONFIG)
+    Dataset(str(tmp_path / "taller")).append(synthetic(1, seed=3), dataclasses.replace(GRID_CONFIG, height_limit=9))
+    Dataset(str(tmp_path / "wider")).append(synthetic(1, seed=3, grid=(6, 6)),
+                                            dataclasses.replace(GRID_CONFIG, pallet_width=6))
+    for message, given in refused.items():
+        with pytest.raises(ValueError, match=message):
+            dataset.load_folders(given)
+    with pytest.raises(TypeError, match="not one path"):
+        dataset.load_folders(folders[0])
 
 
 def test_duplicates_within_an_append_are_dropped():

@@ -561,6 +561,12 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     dataset.Dataset(shared).append(dataset.concatenate([scenes, copy]), SCENE_CONFIG)
     samples, height, excluded = mask_iou.load_samples([shared], "validation", 0.3, 8, [], None, 0)
     assert excluded == 1 and len(samples) == held.sum() and height == 8
+    # The same over two folders, the training input in one and its copy in the other's validation
+    # episode: pooled, as train-mask pools --data, the copy is not held out either.
+    copy_only = str(tmp_path / "copy_only")
+    dataset.Dataset(copy_only).append(copy, SCENE_CONFIG)
+    samples, height, excluded = mask_iou.load_samples([data, copy_only], "validation", 0.3, 8, [], None, 0)
+    assert excluded == 1 and len(samples) == held.sum() and height == 8
 
 
 def test_mask_iou_places_each_error_in_its_labels_count_bin():
@@ -606,9 +612,13 @@ def test_train_mask_pools_several_data_folders(tmp_path, capsys):
     assert pooled["history"] == single["history"] and pooled["validation"] == single["validation"]
     assert checkpoint.Checkpointer(pooled_run).restore_config()["extra"]["data"] == [
         os.path.abspath(first), os.path.abspath(second)]
-    capsys.readouterr()
-    assert main(["train-mask", "--data", first, "--out", pooled_run, *common[:-2]]) == 2
-    assert "trained with other settings or data" in capsys.readouterr().err
+    assert checkpoint.Checkpointer(single_run).restore_config()["extra"]["data"] == os.path.abspath(both)
+    capsys.readouterr()  # the same samples in another order of folders is other data to a resume: refused
+    assert main(["train-mask", "--data", second, first, "--out", pooled_run, *common]) == 2
+    error = capsys.readouterr().err
+    assert "trained with other settings or data" in error and "data" in error.split("saved, now: ")[1]
+    assert main(["train-mask", "--data", first, str(tmp_path / "typo"), "--out", str(tmp_path / "r"), *common]) == 2
+    assert "--data: not a dataset" in capsys.readouterr().err
 
 
 def test_mask_pipeline_trains_and_scores_data_labelled_elsewhere(tmp_path):
