@@ -243,15 +243,15 @@ def load_folders(folders: Sequence[str]) -> tuple[Samples | None, int | None]:
         values = {store.path: store.index.get(field) for store in stores}
         if len({json.dumps(value) for value in values.values()}) > 1:
             raise ValueError(f"the dataset folders differ in {field}: {values}")
+    parts = [store.load() for store in stores]
     seen: dict[str, str] = {}
     for store in stores:
-        hashes = store.hashes()
+        hashes = store.hashes()  # verified by the load just now: no shard is read again
         shared = sorted({seen[h] for h in hashes if h in seen})
         if shared:
             raise ValueError(f"dataset folders {shared} and {store.path} hold the same samples (a relabelled "
                              "copy beside its source?): pool one of them")
         seen.update(dict.fromkeys(hashes, store.path))
-    parts = [store.load() for store in stores]
     return (concatenate(parts) if parts else None), (stores[0].height_limit if stores else None)
 
 
@@ -449,10 +449,18 @@ class Dataset:
             key = self._file_key(entry)
             cached = self._verified.get(entry["file"])
             if key is None or cached is None or cached[0] != key:
-                cached = (key, frozenset(self.read_shard(entry)["sample_hash"].tolist()))
-                self._verified[entry["file"]] = cached
+                self._read_verified(entry)
+                cached = self._verified[entry["file"]]
             found.update(cached[1])
         return found
+
+    def _read_verified(self, entry: dict) -> dict[str, np.ndarray]:
+        """`read_shard`, remembering the verified file's sample hashes for `hashes` (so a `load`
+        followed by `hashes` or an append reads each shard once)."""
+        key = self._file_key(entry)  # before the read: a write during it changes the key
+        arrays = self.read_shard(entry)
+        self._verified[entry["file"]] = (key, frozenset(arrays["sample_hash"].tolist()))
+        return arrays
 
     def load(self, split_name: str | None = None, validation_fraction: float = 0.1) -> Samples | None:
         """Every sample (or one split's), checksums verified; None for an empty dataset.
@@ -461,7 +469,7 @@ class Dataset:
         """
         parts = []
         for entry in self.index["shards"]:
-            arrays = self.read_shard(entry)
+            arrays = self._read_verified(entry)
             try:
                 parts.append(make_samples(**{name: arrays[name] for name in FIELDS}))
             except ValueError as error:  # written wrong, under a matching checksum

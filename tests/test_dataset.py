@@ -122,7 +122,7 @@ def test_load_folders_pools_datasets_of_one_pallet_and_refuses_two(tmp_path):
     assert height == GRID_CONFIG.height_limit
     assert_samples_equal(pooled, dataset.concatenate([first, second]))
     assert dataset.load_folders([]) == (None, None)
-    refused = {  # each before any sample is read
+    refused = {  # each named in its error
         "not a dataset": [folders[0], str(tmp_path / "typo")],
         "given more than once": [folders[0], folders[1], folders[0] + "/"],
         "hold the same samples": [folders[0], folders[1], str(tmp_path / "copy")],
@@ -246,7 +246,7 @@ def test_damaged_shard_is_reported_by_name(tmp_path, damage):
 
 def test_appending_reads_each_stored_shard_once_and_a_changed_shard_again(tmp_path, monkeypatch):
     """`hashes` verifies a shard once per Dataset object, not once per append (collect appends every
-    batch), but a shard whose file changed afterwards is verified again and its damage reported."""
+    batch) nor again after a `load`, but a shard whose file changed afterwards is verified again and its damage reported."""
     reads = []
     read_shard = Dataset.read_shard
     monkeypatch.setattr(Dataset, "read_shard", lambda self, entry: reads.append(entry["file"]) or read_shard(self, entry))
@@ -256,6 +256,11 @@ def test_appending_reads_each_stored_shard_once_and_a_changed_shard_again(tmp_pa
         store.append(synthetic(2, seed=seed))
     assert reads == [store.shards[0]["file"]]  # the shard this object found; the ones it wrote it knows
     assert len(store.hashes()) == len(store) == 20 and len(reads) == 1
+    reads.clear()
+    fresh = Dataset(str(tmp_path))  # a load verifies every shard, and `hashes` after it reads none again
+    assert len(fresh.load()) == 20 and fresh.hashes() == store.hashes()
+    assert reads == [entry["file"] for entry in fresh.shards]
+    reads.clear()
     path = tmp_path / store.shards[2]["file"]
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0xFF
