@@ -279,9 +279,8 @@ def relabel(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from palletjax import dataset
-    from palletjax.io import as_tuples, atomic_write_json
-    from palletjax.physics import RAN_BEFORE_FIELD, PhysicsConfig
-    from palletjax.types import EnvConfig
+    from palletjax.io import atomic_write_json
+    from palletjax.physics import recorded_configs
 
     source = dataset.Dataset(args.data)
     if not source.shards:
@@ -310,22 +309,10 @@ def relabel(args: argparse.Namespace) -> int:
     tasks = []
     for number, entry in enumerate(source.shards):
         meta = entry.get("meta", {})
-        if "env" not in meta or "physics" not in meta:
-            raise ValueError(f"shard {entry['file']} of {args.data} does not record the env and physics "
-                             "configs it was collected with (meta 'env', 'physics')")
+        env_config, physics_config = recorded_configs(meta, f"shard {entry['file']} of {args.data}", args.draws)
         arrays = source.read_shard(entry)
         if set(arrays["sample_hash"].tolist()) <= done:
             continue  # written by an earlier run of the same command
-        env = {k: as_tuples(v) for k, v in meta["env"].items()}
-        physics = {k: as_tuples(v) for k, v in meta["physics"].items()}
-        # Labels from before a field existed ran its old behaviour (the early exit, the static ranking): so do these.
-        physics = {**RAN_BEFORE_FIELD, **physics}
-        try:
-            env_config = EnvConfig(**env)
-            physics_config = PhysicsConfig(**{**physics, "num_draws": args.draws})
-        except TypeError as error:  # a field this version of the configs does not have
-            raise ValueError(f"shard {entry['file']} of {args.data}: its recorded configs do not fit this "
-                             f"palletjax's EnvConfig and PhysicsConfig ({error})") from error
         if args.add:  # pooling needs the cells the stored labels simulated: planned before any physics
             samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
             dataset.check_planned_cells(labeller_for(env_config, physics_config), samples, env_config, entry["file"])
@@ -500,7 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    help="U-Net channels per level (default 32 64 128)")
     train_mask_parser.add_argument("--extra-inputs", nargs="*", default=[], metavar="NAME",
                                    help="input planes after the paper's 4: names from palletjax.mask_model.EXTRA_INPUTS "
-                                        "(support, slack, resting)")
+                                        "(support, slack, resting) and MASS_INPUTS (box_mass, top_mass)")
     train_mask_parser.add_argument("--augment", action="store_true",
                                    help="train on random mirror images and transposes of the samples (exact symmetries)")
     train_mask_parser.add_argument("--validation-fraction", type=float, default=0.1,

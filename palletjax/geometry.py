@@ -255,3 +255,26 @@ def footprint(corner_x: jax.Array, corner_y: jax.Array, dims: jax.Array, config:
         & (cells_y >= corner_y)
         & (cells_y < corner_y + dims[1])
     )
+
+
+def top_masses(
+    placed_corner: jax.Array, placed_dims: jax.Array, placed_masses: jax.Array, num_placed: jax.Array,
+    length: int, width: int,
+) -> jax.Array:
+    """(L, W) float32 kg: the mass of the placed box whose top each cell shows, 0 on the bare floor.
+
+    Args:
+      placed_corner, placed_dims: (B, 3) int32 front-left-bottom cell and oriented dims of each placed
+        box (EnvState's, nominal); placed_masses: (B,) float32 kg; num_placed: () int32, boxes in use.
+      length, width: the grid (static).
+    A box placed later over a cell rests at or above every earlier box there, so the cell's top is
+    the last box in placement order whose footprint covers it.
+    """
+    cells_x = jnp.arange(length)[None, :, None]
+    cells_y = jnp.arange(width)[None, None, :]
+    x, y = placed_corner[:, 0, None, None], placed_corner[:, 1, None, None]
+    l, w = placed_dims[:, 0, None, None], placed_dims[:, 1, None, None]
+    order = jnp.arange(placed_corner.shape[0])[:, None, None]
+    covers = (cells_x >= x) & (cells_x < x + l) & (cells_y >= y) & (cells_y < y + w) & (order < num_placed)
+    top = jnp.max(jnp.where(covers, order, -1), axis=0)  # (L, W) index of the top box, -1: floor
+    return jnp.where(top >= 0, jnp.asarray(placed_masses, jnp.float32)[jnp.maximum(top, 0)], 0.0)

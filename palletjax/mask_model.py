@@ -10,7 +10,9 @@ Input: 4 planes over the pallet grid, the paper's: heightmap / H, and the orient
 w / W, h / H broadcast over the grid. `extra_inputs` adds planes the geometry derives from the same
 (heightmap, box), per corner cell (`EXTRA_INPUTS`): the supported fraction of the base, the centre's
 signed distance inside the support hull, and the resting height; they cost one `placement_features`
-pass per mask and are measured against the 4 planes in the mask experiment. The grid is padded up to a multiple of 2^depth (25 -> 28 for two poolings;
+pass per mask and are measured against the 4 planes in the mask experiment. `MASS_INPUTS` add the
+boxes' masses, which no plane above holds though the labels depend on them: the box's mass, and the
+mass of the box topping each cell (`MassInputs`, from the state's placed boxes). The grid is padded up to a multiple of 2^depth (25 -> 28 for two poolings;
 the pad reads as a wall at the height limit) and the output is cropped back to (L, W) logits.
 Loss and metrics count only geometrically feasible cells: the rest are infeasible by construction.
 
@@ -37,7 +39,7 @@ import optax
 from tqdm import tqdm
 
 from palletjax import checkpoint, geometry
-from palletjax.types import EnvConfig, Observation
+from palletjax.types import EnvConfig, EnvState, Observation
 
 NUM_BINS = 10  # calibration bins over the predicted probability
 # Extra input planes, each per corner cell of the (heightmap, oriented box) pair, in [-1, 1]:
@@ -47,6 +49,14 @@ EXTRA_INPUTS = {
     "resting": "resting height (max height under the footprint) / H",
 }
 SLACK_SCALE = 4.0  # in
+# Input planes of the boxes' masses, which the geometry cannot give: the labels are physics at each
+# sample's own masses (EnvParams' uniform draw), so a network without them can only learn the
+# probability averaged over masses. They need `MassInputs` next to the heightmaps and boxes.
+MASS_INPUTS = {
+    "box_mass": "the box's mass / MASS_SCALE, broadcast over the grid",
+    "top_mass": "mass of the placed box whose top each grid cell shows (0 on the floor) / MASS_SCALE",
+}
+MASS_SCALE = 10.0  # kg: EnvParams' default heaviest box
 LR_SCHEDULES = ("constant", "cosine")
 LR_FLOOR = 0.01  # a cosine schedule's last learning rate, as a fraction of the first
 
@@ -59,7 +69,7 @@ class MaskModelConfig:
     pallet_width: int = 25  # W, cells
     height_limit: int = 25  # H, inches: normalises heights
     features: tuple[int, ...] = (32, 64, 128)  # channels per level; len - 1 poolings
-    extra_inputs: tuple[str, ...] = ()  # names from EXTRA_INPUTS, planes after the paper's 4
+    extra_inputs: tuple[str, ...] = ()  # names from EXTRA_INPUTS and MASS_INPUTS, planes after the paper's 4
     # K, inches: bounds every box side the extra planes are computed for (None: the pallet's longer side)
     max_footprint: int | None = None
 
@@ -75,10 +85,10 @@ class MaskModelConfig:
                 raise ValueError(f"MaskModelConfig.{name} must be a positive integer, got {value!r}")
         if len(self.features) < 1 or any(not isinstance(f, int) or isinstance(f, bool) or f < 1 for f in self.features):
             raise ValueError(f"MaskModelConfig.features must be positive integers, got {self.features!r}")
-        unknown = [name for name in self.extra_inputs if name not in EXTRA_INPUTS]
+        unknown = [name for name in self.extra_inputs if name not in EXTRA_INPUTS and name not in MASS_INPUTS]
         if unknown or len(set(self.extra_inputs)) != len(self.extra_inputs):
-            raise ValueError(f"MaskModelConfig.extra_inputs must be distinct names from {sorted(EXTRA_INPUTS)}, "
-                             f"got {self.extra_inputs!r}")
+            raise ValueError(f"MaskModelConfig.extra_inputs must be distinct names from "
+                             f"{sorted(EXTRA_INPUTS) + sorted(MASS_INPUTS)}, got {self.extra_inputs!r}")
         if self.max_footprint is not None and self.max_footprint > max(self.pallet_length, self.pallet_width):
             raise ValueError(f"MaskModelConfig.max_footprint must be in 1..{max(self.pallet_length, self.pallet_width)} "
                              f"(the pallet's longer side), got {self.max_footprint}")
@@ -94,6 +104,16 @@ class MaskModelConfig:
     def num_inputs(self) -> int:
         """Input planes: heightmap, l, w, h, then the extra ones."""
         return 4 + len(self.extra_inputs)
+
+    @property
+    def geometry_inputs(self) -> tuple[str, ...]:
+        """The extra planes derived from (heightmap, box) by `geometry.placement_features`."""
+        return tuple(name for name in self.extra_inputs if name in EXTRA_INPUTS)
+
+    @property
+    def uses_masses(self) -> bool:
+        """Whether the network reads the boxes' masses: every call then needs `MassInputs`."""
+        return any(name in MASS_INPUTS for name in self.extra_inputs)
 
     def geometry_config(self) -> EnvConfig:
         """An EnvConfig with this grid, H and footprint bound: all `geometry.placement_features` reads."""
@@ -119,7 +139,7 @@ class MaskModelConfig:
     def check_boxes(self, box_dims: np.ndarray, field: str = "box_dims") -> None:
         """Raise if an oriented box's footprint side exceeds K: its extra planes would be computed over
         a truncated footprint (a host check; the planes are computed under jit and cannot raise)."""
-        if not self.extra_inputs or len(box_dims) == 0:
+        if not self.geometry_inputs or len(box_dims) == 0:
             return
         longest = int(np.max(np.asarray(box_dims)[:, :2]))
         if longest > self.footprint_bound:
@@ -137,7 +157,7 @@ class MaskModelConfig:
             raise ValueError(f"{field}: the pallet (L, W, H) is {theirs}, the mask model's is {ours}")
         # a side longer than the pallet's longer side is never a footprint side (`for_env` bounds K so too)
         longest = min(config.max_footprint, max(config.pallet_length, config.pallet_width))
-        if self.extra_inputs and longest > self.footprint_bound:
+        if self.geometry_inputs and longest > self.footprint_bound:
             raise ValueError(f"{field}: a box side of {longest} in exceeds the mask model's max_footprint "
                              f"{self.footprint_bound}; its extra input planes would be computed over a cut footprint")
 
@@ -189,9 +209,10 @@ class MaskModel:
         self.config = config
         self.network = UNet(config.features)
 
-    def inputs(self, heightmaps: jax.Array, boxes: jax.Array) -> jax.Array:
+    def inputs(self, heightmaps: jax.Array, boxes: jax.Array, masses: MassInputs | None = None) -> jax.Array:
         """(B, L, W) int heights, (B, 3) oriented dims -> (B, L', W', C) float32 normalised planes.
 
+        masses: the boxes' masses, required when the config names MASS_INPUTS (ignored otherwise).
         Shapes are checked (when traced too): another grid would be cropped or padded silently.
         """
         config = self.config
@@ -206,9 +227,21 @@ class MaskModel:
         height = jnp.pad(height, pad, constant_values=1.0)  # a wall
         box = boxes.astype(jnp.float32) / scale  # (B, 3)
         planes = [height[..., None], jnp.broadcast_to(box[:, None, None, :], (*height.shape, 3))]
-        if config.extra_inputs:
-            extra = jax.vmap(self._extra_planes)(heightmaps, boxes)  # (B, L, W, E)
-            planes.append(jnp.pad(extra, (*pad, (0, 0))))  # 0 off the pallet
+        extra = {}  # name -> (B, L', W')
+        if config.geometry_inputs:
+            geometric = jnp.pad(jax.vmap(self._extra_planes)(heightmaps, boxes), (*pad, (0, 0)))  # 0 off the pallet
+            extra.update({name: geometric[..., i] for i, name in enumerate(config.geometry_inputs)})
+        if config.uses_masses:
+            if masses is None:
+                raise ValueError(f"this mask model's extra_inputs {config.extra_inputs} read the boxes' masses: "
+                                 "pass masses=MassInputs(box (B,) kg, top (B, L, W) kg)")
+            if masses.box.shape != heightmaps.shape[:1] or masses.top.shape != heightmaps.shape:
+                raise ValueError(f"masses must be MassInputs(box {heightmaps.shape[:1]}, top {tuple(heightmaps.shape)}), "
+                                 f"got box {tuple(masses.box.shape)}, top {tuple(masses.top.shape)}")
+            extra["box_mass"] = jnp.broadcast_to(jnp.asarray(masses.box, jnp.float32)[:, None, None] / MASS_SCALE,
+                                                 height.shape)
+            extra["top_mass"] = jnp.pad(jnp.asarray(masses.top, jnp.float32) / MASS_SCALE, pad)
+        planes.extend(extra[name][..., None] for name in config.extra_inputs)
         return jnp.concatenate(planes, axis=-1)
 
     def _extra_planes(self, heightmap: jax.Array, box: jax.Array) -> jax.Array:
@@ -223,7 +256,7 @@ class MaskModel:
             "slack": lambda: jnp.clip(features.com_slack, -SLACK_SCALE, SLACK_SCALE) / SLACK_SCALE,
             "resting": lambda: features.resting_height.astype(jnp.float32) / config.height_limit,
         }
-        stacked = jnp.stack([planes[name]() for name in config.extra_inputs], axis=-1)
+        stacked = jnp.stack([planes[name]() for name in config.geometry_inputs], axis=-1)
         return jnp.where(features.geometric[..., None], stacked, 0.0)  # 0 where the box leaves the pallet or H
 
     def init(self, key: jax.Array) -> Any:
@@ -231,25 +264,77 @@ class MaskModel:
         shape = (1, *self.config.padded_shape, self.config.num_inputs)
         return _compiled_init(self.config)(key, jnp.zeros(shape, jnp.float32))
 
-    def logits(self, params, heightmaps: jax.Array, boxes: jax.Array) -> jax.Array:
-        """(B, L, W) int32 heightmaps, (B, 3) int32 oriented boxes -> (B, L, W) float32 logits."""
-        out = self.network.apply(params, self.inputs(heightmaps, boxes))
+    def logits(self, params, heightmaps: jax.Array, boxes: jax.Array, masses: MassInputs | None = None) -> jax.Array:
+        """(B, L, W) int32 heightmaps, (B, 3) int32 oriented boxes -> (B, L, W) float32 logits.
+        masses: required when the config names MASS_INPUTS."""
+        out = self.network.apply(params, self.inputs(heightmaps, boxes, masses))
         return out[:, : self.config.pallet_length, : self.config.pallet_width]
 
-    def predict(self, params, heightmaps: jax.Array, boxes: jax.Array) -> jax.Array:
+    def predict(self, params, heightmaps: jax.Array, boxes: jax.Array, masses: MassInputs | None = None) -> jax.Array:
         """(B, L, W) heightmaps, (B, 3) oriented boxes -> (B, L, W) float32 probability of stability."""
-        return jax.nn.sigmoid(self.logits(params, heightmaps, boxes))
+        return jax.nn.sigmoid(self.logits(params, heightmaps, boxes, masses))
 
-    def buffer_probability(self, params, observation: Observation) -> jax.Array:
-        """(N, 6, L, W) float32 stability probability of every buffered box in every orientation."""
+    def buffer_probability(self, params, observation: Observation, masses: MassInputs | None = None) -> jax.Array:
+        """(N, 6, L, W) float32 stability probability of every buffered box in every orientation.
+        masses: `buffer_masses(state)`, MassInputs(box (N,), top (L, W)), when the config names MASS_INPUTS."""
         oriented = geometry.all_orientations(observation.buffer_dims).reshape(-1, 3)  # (N*6, 3)
         heightmaps = jnp.broadcast_to(observation.heightmap, (oriented.shape[0], *observation.heightmap.shape))
-        return self.predict(params, heightmaps, oriented).reshape(observation.geometric_mask.shape)
+        if masses is not None:  # each slot's mass for its 6 orientations; one top-mass map for all
+            masses = MassInputs(jnp.repeat(masses.box, 6), jnp.broadcast_to(masses.top, heightmaps.shape))
+        return self.predict(params, heightmaps, oriented, masses).reshape(observation.geometric_mask.shape)
 
-    def buffer_mask(self, params, observation: Observation, threshold: float | jax.Array = 0.5) -> jax.Array:
+    def buffer_mask(self, params, observation: Observation, threshold: float | jax.Array = 0.5,
+                    masses: MassInputs | None = None) -> jax.Array:
         """(N, 6, L, W) bool: predicted stable (probability >= threshold) and geometrically feasible.
         Check the environment once on the host first: `model.config.check_env(env.config)`."""
-        return (self.buffer_probability(params, observation) >= threshold) & observation.geometric_mask
+        return (self.buffer_probability(params, observation, masses) >= threshold) & observation.geometric_mask
+
+
+class MassInputs(NamedTuple):
+    """The boxes' masses a network with MASS_INPUTS reads, for B (heightmap, box) pairs."""
+
+    box: jax.Array  # (B,) float32 kg, the box being placed
+    top: jax.Array  # (B, L, W) float32 kg, the placed box topping each cell (`geometry.top_masses`), 0 on the floor
+
+
+def buffer_masses(state: EnvState) -> MassInputs:
+    """MassInputs(box (N,), top (L, W)) of one environment state's buffer, for `buffer_probability`
+    (jit- and vmap-able: the robot knows the mass of each box it holds and has placed)."""
+    length, width = state.heightmap.shape
+    top = geometry.top_masses(state.placed_corner, state.placed_dims, state.placed_masses, state.num_placed,
+                              length, width)
+    return MassInputs(state.queue_masses[state.buffer_index], top)
+
+
+MASS_FIELDS = ("box_mass", "placed_corner", "placed_dims", "placed_masses", "num_placed")
+
+
+def check_mass_fields(data, field: str = "data") -> None:
+    """Raise unless `data` has the fields `sample_masses` reads (a host check, before any jit)."""
+    missing = [name for name in MASS_FIELDS if not hasattr(data, name)]
+    if missing:
+        raise ValueError(f"{field}: a mask model with mass inputs needs the samples' {missing}")
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_top_masses(length: int, width: int):
+    return jax.jit(jax.vmap(functools.partial(geometry.top_masses, length=length, width=width)))
+
+
+def sample_masses(data, indices: np.ndarray | None = None, chunk: int = 512) -> MassInputs:
+    """MassInputs of rows `indices` (all if None) of any object with box_mass (M,), placed_corner,
+    placed_dims (M, B, 3), placed_masses (M, B) and num_placed (M,) (e.g. dataset.Samples), host
+    arrays; `chunk` rows at a time (the cover test holds B x L x W per row)."""
+    check_mass_fields(data)
+    rows = np.arange(len(data.box_mass)) if indices is None else np.asarray(indices)
+    length, width = np.asarray(data.heightmap).shape[1:]
+    top_masses = _compiled_top_masses(int(length), int(width))
+    fields = [(np.asarray(getattr(data, name)), dtype) for name, dtype in (
+        ("placed_corner", jnp.int32), ("placed_dims", jnp.int32), ("placed_masses", jnp.float32), ("num_placed", jnp.int32))]
+    tops = [np.asarray(top_masses(*(jnp.asarray(field[rows[begin : begin + chunk]], dtype) for field, dtype in fields)))
+            for begin in range(0, len(rows), chunk)]
+    top = np.concatenate(tops) if tops else np.zeros((0, length, width), np.float32)
+    return MassInputs(np.asarray(data.box_mass, np.float32)[rows], top)
 
 
 @functools.lru_cache(maxsize=8)
@@ -403,26 +488,45 @@ class Batch(NamedTuple):
     box_dims: jax.Array  # (B, 3) int32
     probability: jax.Array  # (B, L, W) float32 target
     geometric: jax.Array  # (B, L, W) bool; all False for padding samples
+    masses: MassInputs | None = None  # for networks with MASS_INPUTS
 
 
 def make_batch(data, indices: np.ndarray, valid: np.ndarray | None = None,
-               symmetries: np.random.Generator | None = None) -> Batch:
+               symmetries: np.random.Generator | None = None, masses: bool = False) -> Batch:
     """Gather rows of any object with heightmap, box_dims, probability, geometric (e.g. dataset.Samples);
-    with `symmetries`, each row under a random symmetry of the pallet (`mirror_samples`)."""
+    with `symmetries`, each row under a random symmetry of the pallet (`mirror_samples`); with `masses`,
+    the rows' MassInputs too (`sample_masses`: the object needs the placed boxes and masses)."""
     heightmap, box_dims, probability, geometric = (
         np.asarray(getattr(data, name))[indices] for name in ("heightmap", "box_dims", "probability", "geometric"))
+    mass = sample_masses(data, indices) if masses else None
     if valid is not None:
         geometric = geometric & valid[:, None, None]
     if symmetries is not None:
         flip = symmetries.random((len(indices), 3)) < 0.5
         flip[:, 2] &= heightmap.shape[1] == heightmap.shape[2]  # a transpose needs a square pallet
         heightmap, box_dims, probability, geometric = mirror_samples(heightmap, box_dims, probability, geometric, flip)
+        if mass is not None:
+            mass = MassInputs(mass.box, mirror_grid(mass.top, flip))
     return Batch(
         jnp.asarray(heightmap, jnp.int32),
         jnp.asarray(box_dims, jnp.int32),
         jnp.asarray(probability, jnp.float32),
         jnp.asarray(geometric),
+        None if mass is None else MassInputs(jnp.asarray(mass.box), jnp.asarray(mass.top)),
     )
+
+
+def mirror_grid(planes: np.ndarray, flip: np.ndarray) -> np.ndarray:
+    """(B, L, W) planes per grid cell (the heightmap, top masses) under `mirror_samples`' symmetries,
+    host-side: mirrored along x and / or y, then transposed, as flip (B, 3) says."""
+    planes = planes.copy()
+    for i in np.nonzero(flip.any(axis=1))[0]:
+        for axis in (0, 1):
+            if flip[i, axis]:
+                planes[i] = np.flip(planes[i], axis)
+        if flip[i, 2]:
+            planes[i] = planes[i].T
+    return planes
 
 
 def mirror_samples(heightmap: np.ndarray, box_dims: np.ndarray, probability: np.ndarray, geometric: np.ndarray,
@@ -438,24 +542,24 @@ def mirror_samples(heightmap: np.ndarray, box_dims: np.ndarray, probability: np.
     label of corner x' is the label of corner L-l-x' (corners past L-l stay infeasible).
     Returns: the four arrays, transformed.
     """
-    heightmap, box_dims = heightmap.copy(), box_dims.copy()
+    box_dims = box_dims.copy()
     probability, geometric = probability.copy(), geometric.copy()
     length, width = heightmap.shape[1:]
     if np.any(flip[:, 2]) and length != width:
         raise ValueError(f"flip: a transpose needs a square pallet, got {length} x {width}")
+    heightmap = mirror_grid(heightmap, flip)
     for i in np.nonzero(flip.any(axis=1))[0]:
         for axis in (0, 1):
             if not flip[i, axis]:
                 continue
             last = heightmap.shape[1 + axis] - int(box_dims[i, axis])  # the last feasible corner
-            heightmap[i] = np.flip(heightmap[i], axis)
             for plane in (probability, geometric):
                 moved = np.zeros_like(plane[i])
                 source = np.moveaxis(plane[i], axis, 0)
                 np.moveaxis(moved, axis, 0)[: last + 1] = source[last::-1] if last >= 0 else source[:0]
                 plane[i] = moved
         if flip[i, 2]:
-            heightmap[i], probability[i], geometric[i] = heightmap[i].T, probability[i].T, geometric[i].T
+            probability[i], geometric[i] = probability[i].T, geometric[i].T
             box_dims[i, :2] = box_dims[i, 1::-1]
     return heightmap, box_dims, probability, geometric
 
@@ -485,10 +589,12 @@ def pallet_symmetries(length: int, width: int) -> np.ndarray:
     return flips if length == width else flips[~flips[:, 2]]
 
 
-def symmetric_probability(predict, heightmaps: np.ndarray, boxes: np.ndarray, geometric: np.ndarray) -> np.ndarray:
+def symmetric_probability(predict, heightmaps: np.ndarray, boxes: np.ndarray, geometric: np.ndarray,
+                          masses: MassInputs | None = None) -> np.ndarray:
     """(B, L, W) float32: a prediction averaged over the pallet's symmetries (test-time augmentation).
 
-    predict: (heightmaps (B, L, W), boxes (B, 3)) -> (B, L, W) probability, host arrays in and out.
+    predict: (heightmaps (B, L, W), boxes (B, 3)) -> (B, L, W) probability, host arrays in and out;
+    with `masses` (host MassInputs), predict(heightmaps, boxes, masses), the top masses moved too.
     The physics is symmetric, so each moved sample's prediction, moved back, is an estimate of the
     same cells' probability; their mean is an ensemble of S views for S times the inference cost.
     Only cells on `geometric` (B, L, W) are meaningful: corners past L - l or W - w come back 0.
@@ -499,7 +605,8 @@ def symmetric_probability(predict, heightmaps: np.ndarray, boxes: np.ndarray, ge
         flip = np.broadcast_to(flip, (len(heightmaps), 3))
         zeros = np.zeros(heightmaps.shape, np.float32)
         moved_h, moved_d, _, _ = mirror_samples(heightmaps, boxes, zeros, geometric, flip)
-        total += unmirror_planes(np.asarray(predict(moved_h, moved_d), np.float32), boxes, flip)
+        moved = () if masses is None else (MassInputs(masses.box, mirror_grid(masses.top, flip)),)
+        total += unmirror_planes(np.asarray(predict(moved_h, moved_d, *moved), np.float32), boxes, flip)
     return (total / len(flips)).astype(np.float32)
 
 
@@ -521,7 +628,7 @@ def make_train_step(model: MaskModel, optimizer: optax.GradientTransformation, p
     """-> jitted step(params, opt_state, batch) -> (params, opt_state, loss ())."""
 
     def loss_fn(params, batch: Batch):
-        logits = model.logits(params, batch.heightmap, batch.box_dims)
+        logits = model.logits(params, batch.heightmap, batch.box_dims, batch.masses)
         return masked_bce(logits, batch.probability, batch.geometric, positive_weight)
 
     def step(params, opt_state, batch: Batch):
@@ -536,7 +643,7 @@ def make_eval_step(model: MaskModel):
     """-> jitted evaluate(params, batch) -> MetricCounts over the batch's geometric cells."""
 
     def evaluate(params, batch: Batch) -> MetricCounts:
-        probability = model.predict(params, batch.heightmap, batch.box_dims)
+        probability = model.predict(params, batch.heightmap, batch.box_dims, batch.masses)
         return metric_counts(probability, batch.probability, batch.geometric)
 
     return jax.jit(evaluate)
@@ -566,7 +673,8 @@ def evaluate(model: MaskModel, params, data, batch_size: int = 256) -> dict:
     for begin in range(0, count, batch_size):
         indices = np.arange(begin, begin + batch_size)
         valid = indices < count
-        counts = eval_step(params, make_batch(data, np.minimum(indices, count - 1), valid))
+        counts = eval_step(params, make_batch(data, np.minimum(indices, count - 1), valid,
+                                              masses=model.config.uses_masses))
         total = counts if total is None else add_counts(total, counts)
     if total is None:
         zeros = jnp.zeros(())
@@ -632,6 +740,10 @@ def train(
     if count == 0:
         raise ValueError("train_data is empty")
     model.config.check_boxes(train_data.box_dims, "train_data.box_dims")
+    if model.config.uses_masses:
+        check_mass_fields(train_data, "train_data")
+        if validation_data is not None:
+            check_mass_fields(validation_data, "validation_data")
     if validation_data is not None:
         model.config.check_boxes(validation_data.box_dims, "validation_data.box_dims")
     steps_per_epoch = num_batches(count, config.batch_size)
@@ -691,7 +803,8 @@ def train(
         started = time.perf_counter()
         bar = tqdm(order, desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch", disable=not progress, leave=False)
         for indices in bar:
-            batch = make_batch(train_data, indices, symmetries=symmetries if config.augment else None)
+            batch = make_batch(train_data, indices, symmetries=symmetries if config.augment else None,
+                               masses=model.config.uses_masses)
             params, opt_state, loss = train_step(params, opt_state, batch)
             losses.append(loss)
             step += 1

@@ -38,6 +38,7 @@ from mujoco import mjx
 
 from palletjax import geometry
 from palletjax.env import Judgement
+from palletjax.io import as_tuples
 from palletjax.types import EnvConfig, EnvState, Placement
 
 INCH = 0.0254  # m
@@ -179,6 +180,25 @@ RAN_BEFORE_FIELD = {
     "static_new_box_first": False,  # statics nearest to any free body first, ties by index
     "free_neighbours": False,  # only the carriers free (the default before 2026-12-17)
 }
+
+
+def recorded_configs(meta: dict, where: str, num_draws: int | None = None) -> tuple[EnvConfig, PhysicsConfig]:
+    """The EnvConfig and PhysicsConfig a dataset shard's meta records ('env', 'physics'), to label
+    its states again the way they were labelled (`num_draws`: K of the new labels, else the recorded
+    K). A field the record lacks ran its behaviour from before it existed (`RAN_BEFORE_FIELD`).
+    ValueError naming `where` if the meta lacks them or they do not fit this version's configs."""
+    if "env" not in meta or "physics" not in meta:
+        raise ValueError(f"{where} does not record the env and physics configs it was collected with "
+                         "(meta 'env', 'physics')")
+    env = {k: as_tuples(v) for k, v in meta["env"].items()}
+    physics = {**RAN_BEFORE_FIELD, **{k: as_tuples(v) for k, v in meta["physics"].items()}}
+    if num_draws is not None:
+        physics["num_draws"] = num_draws
+    try:
+        return EnvConfig(**env), PhysicsConfig(**physics)
+    except TypeError as error:  # a field this version of the configs does not have
+        raise ValueError(f"{where}: its recorded configs do not fit this palletjax's EnvConfig and "
+                         f"PhysicsConfig ({error})") from error
 
 
 def default_tiers(max_free: int) -> tuple[int, ...]:

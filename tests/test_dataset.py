@@ -24,10 +24,10 @@ from palletjax.cli import main
 from palletjax.dataset import Dataset, DatasetError
 from palletjax.env import Palletization
 from palletjax.heuristics import make_planner
-from palletjax.physics import RAN_BEFORE_FIELD, Labeller, Labels, plan_cells, PhysicsConfig
+from palletjax.physics import RAN_BEFORE_FIELD, CLabeller, Labeller, Labels, plan_cells, PhysicsConfig
 from palletjax.types import EnvConfig
 
-from conftest import replay_heightmap
+from conftest import load_experiment, replay_heightmap
 
 GRID = (6, 5)
 BOXES = 4
@@ -596,6 +596,30 @@ def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
                  "--seed", "5"]) == 2
     assert "relabelled with" in capsys.readouterr().err
     assert json.load(open(tmp_path / "in_c.json"))["engine"] == "c"
+
+    # The masses' worth (experiments/mass_blind.py) on these states: refused before any physics when
+    # the mass sets do not divide K; the cells relabelled at the stored masses passed in as other
+    # masses are the cells relabelled with the stored ones (the same key: the same draws).
+    mass_blind = load_experiment("mass_blind")
+    with pytest.raises(SystemExit):
+        mass_blind.main(["--data", str(tmp_path / "data"), "--out", str(tmp_path / "mb.json"), "--draws", "3",
+                         "--mass-sets", "2", "--engine", "c", "--workers", "1"])
+    assert "--mass-sets must divide --draws" in capsys.readouterr().err and not (tmp_path / "mb.json").exists()
+    env_config, physics_config = mass_blind.folder_configs(Dataset(str(tmp_path / "data")), 2)
+    cells = mass_blind.choose_cells(samples, 6, 0)
+    states = dataset.states_from_samples(samples, env_config)
+    with CLabeller(env_config, physics_config, workers=1) as labeller:
+        own = mass_blind.relabel_cells(labeller, jax.random.PRNGKey(1), states, samples, cells)
+        passed = mass_blind.relabel_cells(labeller, jax.random.PRNGKey(1), states, samples, cells,
+                                          (samples.placed_masses, samples.box_mass))
+    np.testing.assert_array_equal(own, passed)
+    assert mass_blind.main(["--data", str(tmp_path / "data"), "--out", str(tmp_path / "mb.json"),
+                            "--cells", "6", "--draws", "2", "--mass-sets", "2", "--engine", "c", "--workers", "1"]) == 0
+    report = json.load(open(tmp_path / "mb.json"))
+    assert report["cells"] == min(6, int((samples.simulated & samples.geometric).sum())) and report["draws"] == 2
+    assert set(report["table"]["all"]) == {"stored", "mass_blind", "support", "com"}
+    assert report["table"]["dbl"] == report["table"]["all"]  # one source
+    assert 0.0 <= report["table"]["all"]["mass_blind"]["mean_abs_dp"] <= 1.0
 
 
 @pytest.mark.timeout(600)

@@ -339,3 +339,16 @@ def test_masks_match_brute_force_on_a_random_stack():
     fully_supported[:16, :18] = flat & geometric[0, 0, :16, :18]
     assert fully_supported.any()
     assert not (fully_supported & ~com).any()
+
+
+def test_top_masses_name_the_box_each_cell_shows():
+    # On a 5 x 3 grid: box 0 (1 kg) on x 0..1, box 1 (2 kg) on x 2..3, box 2 (5 kg) bridging them on
+    # x 1..2 of row y = 0, and box 3 (7 kg) covering everything but not yet placed (num_placed = 3).
+    corner = jnp.array([[0, 0, 0], [2, 0, 0], [1, 0, 3], [0, 0, 0]])
+    dims = jnp.array([[2, 2, 3], [2, 2, 3], [2, 1, 2], [5, 3, 9]])
+    masses = jnp.array([1.0, 2.0, 5.0, 7.0])
+    top = np.asarray(geometry.top_masses(corner, dims, masses, jnp.int32(3), 5, 3))
+    np.testing.assert_array_equal(top, [[1, 1, 0], [5, 1, 0], [5, 2, 0], [2, 2, 0], [0, 0, 0]])
+    everything = np.asarray(geometry.top_masses(corner, dims, masses, jnp.int32(4), 5, 3))
+    np.testing.assert_array_equal(everything, np.full((5, 3), 7.0))
+    np.testing.assert_array_equal(np.asarray(geometry.top_masses(corner, dims, masses, jnp.int32(0), 5, 3)), 0.0)

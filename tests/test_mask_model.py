@@ -237,6 +237,88 @@ def test_unmirror_planes_inverts_mirror_samples_and_symmetric_average_keeps_a_sy
     assert not np.array_equal(averaged[geometric], low_x(heightmaps, boxes)[geometric])
 
 
+def test_mass_input_planes_and_their_refusals():
+    config = MaskModelConfig(6, 5, 10, features=(8, 8), extra_inputs=("top_mass", "support", "box_mass"), max_footprint=4)
+    assert config.uses_masses and config.geometry_inputs == ("support",) and config.num_inputs == 7
+    model = MaskModel(config)
+    heightmap = np.zeros((1, 6, 5), np.int32)
+    heightmap[0, :2, :2] = 3
+    top = np.zeros((1, 6, 5), np.float32)
+    top[0, :2, :2] = 4.0  # a 4 kg box makes the tower
+    masses = mask_model.MassInputs(jnp.array([2.5]), jnp.asarray(top))
+    planes = np.asarray(model.inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 1]]), masses))
+    assert planes.shape == (1, 6, 6, 7)
+    # the extra planes in extra_inputs' order: top mass, support, box mass
+    np.testing.assert_allclose(planes[0, :, :5, 4], top[0] / mask_model.MASS_SCALE)
+    assert np.all(planes[0, :, 5, 4] == 0.0)  # padding
+    np.testing.assert_allclose(planes[0, 0, 0, 5], 0.5)  # half the base on the tower, as without masses
+    np.testing.assert_allclose(planes[0, ..., 6], 2.5 / mask_model.MASS_SCALE)  # broadcast, padding too
+    with pytest.raises(ValueError, match="read the boxes' masses: pass masses=MassInputs"):
+        model.inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 1]]))
+    with pytest.raises(ValueError, match=r"masses must be MassInputs\(box \(1,\), top \(1, 6, 5\)\)"):
+        model.inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 1]]), mask_model.MassInputs(jnp.array([2.5]), top[:, :5]))
+    with pytest.raises(ValueError, match="extra_inputs must be distinct names from .*'box_mass', 'top_mass'"):
+        MaskModelConfig(extra_inputs=("mass",))
+    assert MaskModelConfig.from_json(json.loads(json.dumps(config.to_json()))) == config
+    # Mass planes alone add no footprint bound.
+    MaskModelConfig(6, 5, 10, features=(8, 8), extra_inputs=("box_mass",), max_footprint=2).check_boxes(np.array([[5, 4, 1]]))
+    with pytest.raises(ValueError, match=r"train_data: a mask model with mass inputs needs the samples' \['box_mass'"):
+        mask_model.train(model, mask_model.Batch(heightmap, np.array([[4, 2, 1]]), top, top > 0), None, TrainConfig(),
+                         progress=False, log=None)
+
+
+def test_buffer_masses_come_from_the_state_and_the_buffer_mask_traces_once():
+    env = Palletization(SCENE_CONFIG)
+    state, timestep = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    state, timestep = jax.jit(env.step)(state, jnp.int32(0))  # slot 0, orientation 0, corner (0, 0)
+    masses = mask_model.buffer_masses(state)
+    np.testing.assert_array_equal(masses.box, state.queue_masses[state.buffer_index])
+    placed = np.asarray(state.placed_dims[0])
+    expected_top = np.zeros((8, 8), np.float32)
+    expected_top[: placed[0], : placed[1]] = state.placed_masses[0]
+    assert int(state.num_placed) == 1
+    np.testing.assert_array_equal(masses.top, expected_top)
+    model = MaskModel(dataclasses.replace(TINY_MODEL, extra_inputs=("box_mass", "top_mass")))
+    params = model.init(jax.random.PRNGKey(0))
+    buffer_mask = jax.jit(chex.assert_max_traces(model.buffer_probability, n=1))
+    first = buffer_mask(params, timestep.observation, masses)
+    assert first.shape == timestep.observation.geometric_mask.shape
+    heavier = buffer_mask(params, timestep.observation, masses._replace(top=masses.top * 2))
+    assert not np.array_equal(first, heavier)  # the masses reach the network
+
+
+def test_a_mass_aware_network_learns_what_a_mass_blind_one_cannot():
+    # The same 8 scenes twice, one copy stable where the support rule holds and the other never:
+    # the copies differ only in the box's mass (1 kg and 9 kg), so only a network that reads it can
+    # fit both (IoU 1.0); the paper's 4 planes see two labels for one input.
+    scenes = hand_built_scenes(8)
+    both = dataset.concatenate([scenes, scenes.replace(box_mass=scenes.box_mass * 0 + 9.0,
+                                                       probability=np.zeros_like(scenes.probability),
+                                                       episode=scenes.episode + 8)])
+    config = TrainConfig(epochs=150, batch_size=16, learning_rate=1e-2, patience=30)
+    scores = {}
+    for name, extra in (("blind", ()), ("aware", ("box_mass",))):
+        model = MaskModel(dataclasses.replace(TINY_MODEL, extra_inputs=extra))
+        result = mask_model.train(model, both, both, config, progress=False, log=None)
+        scores[name] = mask_model.evaluate(model, result.params, both)["iou"]
+    assert scores["aware"] == 1.0 and scores["blind"] < 0.9, scores
+
+
+def test_symmetric_average_moves_the_top_masses_with_the_heightmap():
+    # With a 1 x 1 box a corner cell is its grid cell, so a predictor that returns the top masses it
+    # is given, averaged over the 8 symmetries of the moved inputs moved back, returns them unchanged;
+    # one that ignored the move (the unmoved masses each time) would average them into a blur.
+    rng = np.random.default_rng(3)
+    heightmaps = rng.integers(0, 4, (2, 8, 8)).astype(np.int32)
+    boxes = np.array([[1, 1, 1], [1, 1, 2]], np.int32)
+    geometric = np.ones((2, 8, 8), bool)
+    masses = mask_model.MassInputs(np.array([1.0, 2.0], np.float32), rng.random((2, 8, 8)).astype(np.float32))
+    averaged = mask_model.symmetric_probability(lambda h, d, m: m.top, heightmaps, boxes, geometric, masses)
+    np.testing.assert_allclose(averaged, masses.top, rtol=1e-6)
+    blurred = mask_model.symmetric_probability(lambda h, d, m: masses.top, heightmaps, boxes, geometric, masses)
+    assert not np.allclose(blurred, masses.top)
+
+
 # -- loss and metrics ------------------------------------------------------------------------------
 
 
@@ -505,7 +587,7 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert len(json.load(open(os.path.join(run, "metrics.json")))["history"]) == 2
     assert main(["train-mask", "--data", data, "--out", run, "--lr", "0"]) == 2
     assert main([*argv[:4], str(tmp_path / "other"), "--extra-inputs", "height"]) == 2
-    assert "extra_inputs must be distinct names from ['resting', 'slack', 'support']" in capsys.readouterr().err
+    assert "extra_inputs must be distinct names from ['resting', 'slack', 'support', 'box_mass', 'top_mass']" in capsys.readouterr().err
     extra_run = str(tmp_path / "run_extra")
     assert main([*argv[:4], extra_run, *argv[5:], "--extra-inputs", "support", "slack", "--augment",
                  "--lr-schedule", "cosine"]) == 0
