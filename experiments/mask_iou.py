@@ -82,17 +82,21 @@ def learned_probability(model: mask_model.MaskModel, params, samples: dataset.Sa
     model.config.check_boxes(samples.box_dims, "the samples' box_dims")
     predict = mask_model.compiled_predict(model.config)  # compiled once per network config
 
-    def predict_all(heightmaps: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    masses = mask_model.sample_masses(samples) if model.config.uses_masses else None
+
+    def predict_all(heightmaps: np.ndarray, boxes: np.ndarray, masses: mask_model.MassInputs | None = None) -> np.ndarray:
         out = []
         for begin in range(0, len(heightmaps), batch_size):
             index = np.minimum(np.arange(begin, begin + batch_size), len(heightmaps) - 1)  # one shape: one trace
-            p = predict(params, jnp.asarray(heightmaps[index]), jnp.asarray(boxes[index]))
+            batch_masses = None if masses is None else mask_model.MassInputs(*(jnp.asarray(m[index]) for m in masses))
+            p = predict(params, jnp.asarray(heightmaps[index]), jnp.asarray(boxes[index]), batch_masses)
             out.append(np.asarray(p)[: min(batch_size, len(heightmaps) - begin)])
         return np.concatenate(out)
 
     if symmetric:
-        return mask_model.symmetric_probability(predict_all, samples.heightmap, samples.box_dims, samples.geometric)
-    return predict_all(samples.heightmap, samples.box_dims)
+        return mask_model.symmetric_probability(predict_all, samples.heightmap, samples.box_dims, samples.geometric,
+                                                masses)
+    return predict_all(samples.heightmap, samples.box_dims, masses)
 
 
 def classification(predicted: np.ndarray, truth: np.ndarray, cells: np.ndarray) -> dict:
