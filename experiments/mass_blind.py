@@ -45,13 +45,47 @@ from palletjax.types import EnvParams  # noqa: E402
 
 
 def folder_configs(store: dataset.Dataset, draws: int):
-    """The one (EnvConfig, PhysicsConfig at K = draws) every shard of `store` records; else SystemExit."""
-    configs = {recorded_configs(entry.get("meta", {}), f"shard {entry['file']} of {store.path}", draws)
-               for entry in store.shards}
+    """The one (EnvConfig, PhysicsConfig at K = draws) every shard of `store` records; else SystemExit.
+
+    Fresh masses are the right mass-blind target only where the visited states do not depend on the
+    masses: shards whose states a physics judge chose (meta 'stability' "physics") are refused."""
+    if not store.shards:
+        raise SystemExit(f"--data {store.path} holds no samples")
+    try:
+        configs = {recorded_configs(entry.get("meta", {}), f"shard {entry['file']} of {store.path}", draws)
+                   for entry in store.shards}
+    except ValueError as error:
+        raise SystemExit(f"--data: {error}") from None
     if len(configs) != 1:
         raise SystemExit(f"--data {store.path}: its shards record {len(configs)} different env / physics configs; "
                          "give a folder collected with one")
+    judged = [entry["file"] for entry in store.shards if entry.get("meta", {}).get("stability") == "physics"]
+    if judged:
+        raise SystemExit(f"--data {store.path}: shard {judged[0]} visited states under the physics judge, which "
+                         "depend on the masses; fresh masses would not be the mass-blind target there")
     return configs.pop()
+
+
+def load_runs(runs: list[str], samples: dataset.Samples, height_limit: int) -> dict[str, tuple]:
+    """{name: (model, params)} of each run, checked against the samples before any physics."""
+    loaded = {}
+    for run in runs:
+        try:
+            model, params, _ = mask_model.load_trained(run)
+        except Exception as error:  # no checkpoint, a damaged one: said before 6 minutes of rollouts
+            raise SystemExit(f"--run {run}: no train-mask checkpoint there ({type(error).__name__}: {error})") from None
+        config = model.config
+        ours, theirs = (*samples.grid, height_limit), (config.pallet_length, config.pallet_width, config.height_limit)
+        if ours != theirs:
+            raise SystemExit(f"--run {run}: the model is for the pallet (L, W, H) {theirs}, the samples are {ours}")
+        try:
+            config.check_boxes(samples.box_dims, "the samples' box_dims")
+        except ValueError as error:
+            raise SystemExit(f"--run {run}: {error}") from None
+        loaded[os.path.basename(os.path.normpath(run))] = (model, params)
+    if len(loaded) != len(runs):
+        raise SystemExit(f"--run: two runs share a folder name ({runs}); the report names each by it")
+    return loaded
 
 
 def choose_cells(samples: dataset.Samples, count: int, seed: int) -> tuple[np.ndarray, ...]:
@@ -112,9 +146,6 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--mass-range must satisfy 0 < MIN <= MAX (kg), got {low} {high}")
     if not os.path.exists(os.path.join(args.data, dataset.INDEX_NAME)):
         parser.error(f"--data {args.data}: not a dataset (no {dataset.INDEX_NAME})")
-    for run in args.run:
-        if not os.path.isdir(run):
-            parser.error(f"--run {run}: no such folder")
     try:
         cli._check_engine(args)
     except ValueError as error:
@@ -123,8 +154,11 @@ def main(argv: list[str] | None = None) -> int:
     store = dataset.Dataset(args.data)
     env_config, physics_config = folder_configs(store, args.draws)
     samples = store.load()
-    if samples is None:
-        raise SystemExit(f"--data {args.data} holds no samples")
+    runs = load_runs(args.run, samples, env_config.height_limit)
+    outside = np.sum((samples.box_mass < low) | (samples.box_mass > high))
+    if outside:
+        print(f"note: {outside} stored box masses lie outside --mass-range {low} {high} kg: the fresh masses are "
+              "drawn from another range than the data's", file=sys.stderr)
     stored_draws = sorted(set(samples.num_draws.tolist()))
     if stored_draws != [args.draws]:
         print(f"note: the stored labels have K = {stored_draws}, the fresh ones {args.draws}: the stored row "
@@ -158,12 +192,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = {"stored": (stored >= 0.5, stored), "mass_blind": (blind >= 0.5, blind)}
     analytic = mask_iou.analytic_masks(samples, env_config.height_limit)
     rows.update({name: (mask[cells], None) for name, mask in analytic.items()})
-    for run in args.run:
-        model, params, _ = mask_model.load_trained(run)
+    for name, (model, params) in runs.items():
         for symmetric in (False, True) if args.symmetries else (False,):
             learned = mask_iou.learned_probability(model, params, samples, symmetric=symmetric)[cells]
-            rows[f"{os.path.basename(os.path.normpath(run))}{'_symmetric' if symmetric else ''}"] = (learned >= 0.5,
-                                                                                                      learned)
+            rows[f"{name}{'_symmetric' if symmetric else ''}"] = (learned >= 0.5, learned)
     groups = {"all": np.ones(len(sample), bool)} | {
         str(source): samples.source[sample] == source for source in sorted(set(samples.source[sample].tolist()))}
     table = {group: {name: scores(mask[chosen], None if p is None else p[chosen], fresh[chosen])

@@ -209,7 +209,9 @@ def sample_hashes(samples) -> np.ndarray:
 
 def model_input_keys(samples: Samples) -> np.ndarray:
     """(M,) bytes of what a mask network sees of each sample, its heightmap and oriented box: two
-    samples with equal keys are the same input (say, the empty pallet in two episodes)."""
+    samples with equal keys are the same input (say, the empty pallet in two episodes). The masses
+    a network with mass inputs also reads are left out: samples that differ only in them count as
+    one input, the cautious side for dropping validation samples training holds."""
     return np.asarray([samples.heightmap[i].tobytes() + samples.box_dims[i].astype(np.int32).tobytes()
                        for i in range(len(samples))], dtype=object)
 

@@ -299,11 +299,12 @@ class MassInputs(NamedTuple):
 
 def buffer_masses(state: EnvState) -> MassInputs:
     """MassInputs(box (N,), top (L, W)) of one environment state's buffer, for `buffer_probability`
-    (jit- and vmap-able: the robot knows the mass of each box it holds and has placed)."""
+    (jit- and vmap-able: the robot knows the mass of each box it holds and has placed); 0 kg for an
+    empty slot, which the geometric mask rules out anyway."""
     length, width = state.heightmap.shape
     top = geometry.top_masses(state.placed_corner, state.placed_dims, state.placed_masses, state.num_placed,
                               length, width)
-    return MassInputs(state.queue_masses[state.buffer_index], top)
+    return MassInputs(jnp.where(state.buffer_valid, state.queue_masses[state.buffer_index], 0.0), top)  # 0: empty slot
 
 
 MASS_FIELDS = ("box_mass", "placed_corner", "placed_dims", "placed_masses", "num_placed")
@@ -519,6 +520,8 @@ def make_batch(data, indices: np.ndarray, valid: np.ndarray | None = None,
 def mirror_grid(planes: np.ndarray, flip: np.ndarray) -> np.ndarray:
     """(B, L, W) planes per grid cell (the heightmap, top masses) under `mirror_samples`' symmetries,
     host-side: mirrored along x and / or y, then transposed, as flip (B, 3) says."""
+    if np.any(flip[:, 2]) and planes.shape[1] != planes.shape[2]:
+        raise ValueError(f"flip: a transpose needs a square pallet, got {planes.shape[1]} x {planes.shape[2]}")
     planes = planes.copy()
     for i in np.nonzero(flip.any(axis=1))[0]:
         for axis in (0, 1):

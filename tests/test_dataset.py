@@ -24,7 +24,7 @@ from palletjax.cli import main
 from palletjax.dataset import Dataset, DatasetError
 from palletjax.env import Palletization
 from palletjax.heuristics import make_planner
-from palletjax.physics import RAN_BEFORE_FIELD, CLabeller, Labeller, Labels, plan_cells, PhysicsConfig
+from palletjax.physics import RAN_BEFORE_FIELD, Labeller, Labels, PhysicsConfig, plan_cells, recorded_configs
 from palletjax.types import EnvConfig
 
 from conftest import load_experiment, replay_heightmap
@@ -598,21 +598,32 @@ def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
     assert json.load(open(tmp_path / "in_c.json"))["engine"] == "c"
 
     # The masses' worth (experiments/mass_blind.py) on these states: refused before any physics when
-    # the mass sets do not divide K; the cells relabelled at the stored masses passed in as other
-    # masses are the cells relabelled with the stored ones (the same key: the same draws).
+    # the mass sets do not divide K, or a --run holds no network; the masses it draws reach the labeller.
     mass_blind = load_experiment("mass_blind")
-    with pytest.raises(SystemExit):
-        mass_blind.main(["--data", str(tmp_path / "data"), "--out", str(tmp_path / "mb.json"), "--draws", "3",
-                         "--mass-sets", "2", "--engine", "c", "--workers", "1"])
-    assert "--mass-sets must divide --draws" in capsys.readouterr().err and not (tmp_path / "mb.json").exists()
-    env_config, physics_config = mass_blind.folder_configs(Dataset(str(tmp_path / "data")), 2)
+    for bad, message in ((["--draws", "3", "--mass-sets", "2"], "--mass-sets must divide --draws"),
+                         (["--run", str(tmp_path / "data")], "no train-mask checkpoint there")):
+        with pytest.raises(SystemExit) as refused:
+            mass_blind.main(["--data", str(tmp_path / "data"), "--out", str(tmp_path / "mb.json"), "--engine", "c",
+                             "--workers", "1", *bad])
+        assert message in capsys.readouterr().err + str(refused.value) and not (tmp_path / "mb.json").exists()
+    env_config, _ = mass_blind.folder_configs(Dataset(str(tmp_path / "data")), 2)
     cells = mass_blind.choose_cells(samples, 6, 0)
     states = dataset.states_from_samples(samples, env_config)
-    with CLabeller(env_config, physics_config, workers=1) as labeller:
-        own = mass_blind.relabel_cells(labeller, jax.random.PRNGKey(1), states, samples, cells)
-        passed = mass_blind.relabel_cells(labeller, jax.random.PRNGKey(1), states, samples, cells,
-                                          (samples.placed_masses, samples.box_mass))
-    np.testing.assert_array_equal(own, passed)
+
+    class Recording:  # what relabel_cells hands the labeller
+        calls = []
+
+        def rollout_cells(self, key, states, dims, masses, pair, cell):
+            self.calls.append((np.asarray(states.placed_masses), np.asarray(masses), pair, cell))
+            return np.ones((len(pair), 2), bool)
+
+    other = (samples.placed_masses + 1.0, samples.box_mass * 2.0)
+    for masses in (None, other):
+        assert np.all(mass_blind.relabel_cells(Recording(), jax.random.PRNGKey(1), states, samples, cells, masses) == 1)
+    (placed, box, pair, cell), (placed_other, box_other, _, _) = Recording.calls
+    np.testing.assert_array_equal(placed, samples.placed_masses), np.testing.assert_array_equal(box, samples.box_mass)
+    np.testing.assert_array_equal(placed_other, other[0]), np.testing.assert_array_equal(box_other, other[1])
+    np.testing.assert_array_equal(pair, cells[0]), np.testing.assert_array_equal(cell, cells[1] * 12 + cells[2])
     assert mass_blind.main(["--data", str(tmp_path / "data"), "--out", str(tmp_path / "mb.json"),
                             "--cells", "6", "--draws", "2", "--mass-sets", "2", "--engine", "c", "--workers", "1"]) == 0
     report = json.load(open(tmp_path / "mb.json"))
@@ -768,3 +779,17 @@ def test_relabel_command_rejects_bad_input_before_any_physics(collected, tmp_pat
         assert main(["relabel", *argv]) == 2
         assert message in capsys.readouterr().err
     assert not os.path.exists(tmp_path / "c" / dataset.INDEX_NAME)
+
+
+def test_recorded_configs_rebuild_a_shards_configs_and_name_what_is_wrong():
+    env, physics = dataclasses.asdict(COLLECT_CONFIG), dataclasses.asdict(PhysicsConfig(num_draws=4))
+    meta = json.loads(json.dumps({"env": env, "physics": physics}))  # as the index stores them: lists
+    assert recorded_configs(meta, "shard x") == (COLLECT_CONFIG, PhysicsConfig(num_draws=4))
+    assert recorded_configs(meta, "shard x", 16)[1] == PhysicsConfig(num_draws=16)
+    # A record from before a field existed gets the behaviour its labels ran then.
+    old = {**meta, "physics": {k: v for k, v in meta["physics"].items() if k not in RAN_BEFORE_FIELD}}
+    assert recorded_configs(old, "shard x")[1] == PhysicsConfig(num_draws=4, **RAN_BEFORE_FIELD)
+    with pytest.raises(ValueError, match=r"shard x does not record the env and physics configs .*\(meta 'env', 'physics'\)"):
+        recorded_configs({"env": meta["env"]}, "shard x")
+    with pytest.raises(ValueError, match="shard x: its recorded configs do not fit this palletjax's EnvConfig"):
+        recorded_configs({**meta, "physics": {**meta["physics"], "solver_of_the_future": 1}}, "shard x")

@@ -285,23 +285,38 @@ def test_buffer_masses_come_from_the_state_and_the_buffer_mask_traces_once():
     assert first.shape == timestep.observation.geometric_mask.shape
     heavier = buffer_mask(params, timestep.observation, masses._replace(top=masses.top * 2))
     assert not np.array_equal(first, heavier)  # the masses reach the network
+    empty = mask_model.buffer_masses(state.replace(buffer_valid=state.buffer_valid.at[0].set(False)))
+    assert float(empty.box[0]) == 0.0 and float(masses.box[0]) > 0.0  # an empty slot holds no mass
 
 
-def test_a_mass_aware_network_learns_what_a_mass_blind_one_cannot():
+def test_a_mass_aware_network_learns_what_a_mass_blind_one_cannot(tmp_path):
     # The same 8 scenes twice, one copy stable where the support rule holds and the other never:
-    # the copies differ only in the box's mass (1 kg and 9 kg), so only a network that reads it can
+    # the copies differ only in the box's mass (1 kg and 3 kg), so only a network that reads it can
     # fit both (IoU 1.0); the paper's 4 planes see two labels for one input.
     scenes = hand_built_scenes(8)
-    both = dataset.concatenate([scenes, scenes.replace(box_mass=scenes.box_mass * 0 + 9.0,
+    both = dataset.concatenate([scenes, scenes.replace(box_mass=scenes.box_mass * 0 + 3.0,
                                                        probability=np.zeros_like(scenes.probability),
                                                        episode=scenes.episode + 8)])
     config = TrainConfig(epochs=150, batch_size=16, learning_rate=1e-2, patience=30)
     scores = {}
     for name, extra in (("blind", ()), ("aware", ("box_mass",))):
         model = MaskModel(dataclasses.replace(TINY_MODEL, extra_inputs=extra))
-        result = mask_model.train(model, both, both, config, progress=False, log=None)
+        result = mask_model.train(model, both, both, config, checkpoint_dir=str(tmp_path / name), progress=False,
+                                  log=None)
         scores[name] = mask_model.evaluate(model, result.params, both)["iou"]
     assert scores["aware"] == 1.0 and scores["blind"] < 0.9, scores
+    # experiments/mass_sensitivity.py sees it read the masses: 3x as heavy, the 1 kg copies are the
+    # 3 kg ones, whose cells it learnt as unstable (P falls, IoU drops); the blind network is refused.
+    data = str(tmp_path / "data")
+    dataset.Dataset(data).append(both, SCENE_CONFIG)
+    sensitivity = load_experiment("mass_sensitivity")
+    out = str(tmp_path / "sensitivity.json")
+    assert sensitivity.main(["--data", data, "--run", str(tmp_path / "aware"), "--out", out]) == 0
+    heavier = json.load(open(out))["variants"]["box_3x"]["geometric"]
+    assert heavier["flipped"] > 0.1 and heavier["mean_probability"][1] < heavier["mean_probability"][0]
+    assert heavier["iou"][0] == 1.0 > heavier["iou"][1]
+    with pytest.raises(SystemExit):
+        sensitivity.main(["--data", data, "--run", str(tmp_path / "blind"), "--out", out])
 
 
 def test_symmetric_average_moves_the_top_masses_with_the_heightmap():
@@ -568,6 +583,23 @@ def test_make_batch_with_symmetries_applies_mirror_samples():
         np.testing.assert_array_equal(np.asarray(got), want)
     plain = mask_model.make_batch(scenes, indices)
     np.testing.assert_array_equal(np.asarray(plain.heightmap), scenes.heightmap)
+    assert plain.masses is None
+    # With masses: each scene's block becomes a placed 4 kg box, so its top masses lie exactly under
+    # the block, and they move with the heightmap under the same symmetries.
+    corners = np.stack([np.argwhere(h == 2).min(axis=0) for h in scenes.heightmap])
+    placed_corner = np.zeros_like(scenes.placed_corner)
+    placed_corner[:, 0, :2] = corners
+    placed_dims = np.zeros_like(scenes.placed_dims)
+    placed_dims[:, 0] = (3, 3, 2)
+    boxed = scenes.replace(placed_corner=placed_corner, placed_dims=placed_dims, num_placed=np.ones(8, np.int32),
+                           placed_masses=np.where(np.arange(scenes.max_boxes) == 0, 4.0, 0.0)[None].repeat(8, 0))
+    batch = mask_model.make_batch(boxed, indices, symmetries=np.random.default_rng(7), masses=True)
+    top = np.asarray(batch.masses.top)
+    np.testing.assert_array_equal(top, np.where(np.asarray(batch.heightmap) > 0, 4.0, 0.0))
+    np.testing.assert_array_equal(batch.masses.box, scenes.box_mass)
+    np.testing.assert_array_equal(top, mask_model.mirror_grid(mask_model.sample_masses(boxed).top, flip))
+    with pytest.raises(ValueError, match="a transpose needs a square pallet, got 8 x 7"):
+        mask_model.mirror_grid(np.zeros((1, 8, 7)), np.array([[False, False, True]]))
 
 
 def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
