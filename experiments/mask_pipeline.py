@@ -64,8 +64,8 @@ def collect_split(args: argparse.Namespace, split: str, states: int, draws: int,
         raise SystemExit(f"--train-states / --round-states: {len(rounds)} rounds of {len(POLICIES)} policies "
                          f"would reach the held-out seeds (at most {EVAL_SEED_OFFSET // len(POLICIES)} rounds)")
     for (round_index, round_states), (index, policy) in itertools.product(rounds, enumerate(POLICIES)):
-        # No new round after the deadline; the run's very first round always goes.
-        if index == 0 and summary["collections"] and args.deadline is not None \
+        # No new round after the deadline; each split's first round always goes (no split left empty).
+        if index == 0 and round_index > 0 and args.deadline is not None \
                 and time.perf_counter() - begun > args.deadline:
             print(f"{split}: deadline of {args.deadline:.0f} s passed, stopping after {round_index} rounds")
             summary.setdefault("stopped_at_deadline", {})[split] = round_index
@@ -130,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="collect in rounds of this many states per policy, each policy in turn (default: "
                              "one round), so a run stopped by --deadline keeps every policy in balance")
     parser.add_argument("--deadline", type=float, default=None,
-                        help="seconds after the start past which no new round of collection begins")
+                        help="seconds after the start past which no new round of collection begins (each "
+                             "split's first round always runs)")
     parser.add_argument("--seed", type=int, default=0)
     cli._add_engine_arguments(parser)
     args = parser.parse_args(argv)

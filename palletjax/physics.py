@@ -1443,9 +1443,11 @@ class CLabeller(_CellLabeller):
         }
 
     def close(self) -> None:
-        """Stop the worker processes (a later call starts new ones)."""
+        """Stop the worker processes at once (a later call starts new ones). A call returns only once
+        every task's result is in, so between calls the workers are idle and nothing is lost; after an
+        error or an interrupt mid-call, the tasks still queued are dropped rather than run to the end."""
         if self._pool is not None:
-            self._pool.close()
+            self._pool.terminate()
             self._pool.join()
             self._pool = None
 

@@ -763,13 +763,16 @@ def test_mask_pipeline_trains_and_scores_data_labelled_elsewhere(tmp_path):
 @pytest.mark.timeout(600)
 def test_mask_pipeline_collects_with_c_mujoco(tmp_path):
     """`--engine c`: both splits labelled by C MuJoCo on one worker process, each shard and the
-    summary saying so; held-out samples are other episodes than training's, with K = --eval-draws."""
+    summary saying so; held-out samples are other episodes than training's, with K = --eval-draws.
+    A deadline already passed stops each split after its first round of two, the held-out split too."""
     pipeline = load_experiment("mask_pipeline")
     out = tmp_path / "pipeline"
-    assert pipeline.main(["--out", str(out), "--collect", "train", "eval", "--skip-train", "--train-states", "1",
-                          "--eval-states", "1", "--train-draws", "1", "--eval-draws", "2", "--orientations", "0",
-                          "--max-free", "1", "--max-static", "1", "--engine", "c", "--workers", "1"]) == 0
+    assert pipeline.main(["--out", str(out), "--collect", "train", "eval", "--skip-train", "--train-states", "2",
+                          "--eval-states", "2", "--round-states", "1", "--deadline", "0.001", "--train-draws", "1",
+                          "--eval-draws", "2", "--orientations", "0", "--max-free", "1", "--max-static", "1",
+                          "--engine", "c", "--workers", "1"]) == 0
     summary = json.load(open(out / "pipeline-train-eval.json"))
+    assert summary["stopped_at_deadline"] == {"train": 1, "eval": 1}
     assert summary["engine"] == "c" and summary["device"] == "cpu: C MuJoCo, 1 process"
     assert [(row["split"], row["policy"]) for row in summary["collections"]] == [
         (split, policy) for split in ("train", "eval") for policy in pipeline.POLICIES]

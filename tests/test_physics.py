@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import time
 
 import chex
 import jax
@@ -471,6 +472,9 @@ def test_c_labeller_labels_as_the_mjx_labeller_does_on_its_draws(tower, tower_la
     with physics.CLabeller(ENV, CONFIG, NOISY, workers=2) as c_labeller:
         three = c_labeller.label(KEY, stack([tower, bridge_scene(), tower]), jnp.asarray([BRICK_DIMS] * 3),
                                  jnp.asarray([BRICK_MASS] * 3))
+        # Leaving the block drops work still queued (as after an error or interrupt mid-call) rather
+        # than waiting for it: a task that would never end holds nothing up (the test timeout would).
+        c_labeller._pool.apply_async(time.sleep, (10**6,))
     np.testing.assert_array_equal(np.asarray(three.probability[0]), np.asarray(c_labels.probability[0]))
     third = np.asarray(three.probability[2])[cells[:, 0], cells[:, 1]]
     np.testing.assert_array_equal(third[clear], in_c[clear])
