@@ -75,14 +75,30 @@ def analytic_masks(samples: dataset.Samples, height_limit: int, batch_size: int 
     return {"support": np.concatenate(support), "com": np.concatenate(com)}
 
 
+def check_model_fits(model: mask_model.MaskModel, samples: dataset.Samples, height_limit: int, where: str) -> None:
+    """SystemExit naming `where` unless the network is for the samples' pallet (L, W, H: another H
+    would normalise the heights wrongly, silently) and its extra planes cover their boxes."""
+    config = model.config
+    pallet, model_pallet = (*samples.grid, height_limit), (config.pallet_length, config.pallet_width, config.height_limit)
+    if pallet != model_pallet:
+        raise SystemExit(f"{where}: the model is for the pallet (L, W, H) {model_pallet}, the samples are {pallet}")
+    try:
+        config.check_boxes(samples.box_dims, "the samples' box_dims")
+    except ValueError as error:
+        raise SystemExit(f"{where}: {error}") from None
+
+
 def learned_probability(model: mask_model.MaskModel, params, samples: dataset.Samples, batch_size: int = 512,
-                        symmetric: bool = False) -> np.ndarray:
+                        symmetric: bool = False, masses: mask_model.MassInputs | None = None) -> np.ndarray:
     """(M, L, W) float32 predicted stability probability; `symmetric`: averaged over the pallet's
-    symmetries (`mask_model.symmetric_probability`, 8 forward passes on a square pallet)."""
+    symmetries (`mask_model.symmetric_probability`, 8 forward passes on a square pallet). A network
+    with mass inputs reads `masses` (host MassInputs of every sample), else the samples' own."""
     model.config.check_boxes(samples.box_dims, "the samples' box_dims")
     predict = mask_model.compiled_predict(model.config)  # compiled once per network config
-
-    masses = mask_model.sample_masses(samples) if model.config.uses_masses else None
+    if model.config.uses_masses and masses is None:
+        masses = mask_model.sample_masses(samples)
+    elif not model.config.uses_masses:
+        masses = None
 
     def predict_all(heightmaps: np.ndarray, boxes: np.ndarray, masses: mask_model.MassInputs | None = None) -> np.ndarray:
         out = []
@@ -254,10 +270,7 @@ def score(reference: Reference, run: str, symmetric: bool, threshold: float, swe
     `loaded`: `mask_model.load_trained(run)` already done (model, params, saved metrics)."""
     model, params, _ = loaded or mask_model.load_trained(run)
     samples, labels, geometric = reference.samples, reference.labels, reference.samples.geometric
-    pallet = (*samples.grid, reference.info["height_limit"])
-    model_pallet = (model.config.pallet_length, model.config.pallet_width, model.config.height_limit)
-    if pallet != model_pallet:  # another H would normalise the heights wrongly, silently
-        raise SystemExit(f"{run}: the model is for the pallet (L, W, H) {model_pallet}, the samples are {pallet}")
+    check_model_fits(model, samples, reference.info["height_limit"], run)
     probability_learned = learned_probability(model, params, samples, symmetric=symmetric)
     masks = {**reference.analytic, "learned": (probability_learned >= threshold) & geometric}
     table = {group: {label: {mask: classification(masks[mask], labels[label], cells) for mask in MASKS}

@@ -74,14 +74,7 @@ def load_runs(runs: list[str], samples: dataset.Samples, height_limit: int) -> d
             model, params, _ = mask_model.load_trained(run)
         except Exception as error:  # no checkpoint, a damaged one: said before 6 minutes of rollouts
             raise SystemExit(f"--run {run}: no train-mask checkpoint there ({type(error).__name__}: {error})") from None
-        config = model.config
-        ours, theirs = (*samples.grid, height_limit), (config.pallet_length, config.pallet_width, config.height_limit)
-        if ours != theirs:
-            raise SystemExit(f"--run {run}: the model is for the pallet (L, W, H) {theirs}, the samples are {ours}")
-        try:
-            config.check_boxes(samples.box_dims, "the samples' box_dims")
-        except ValueError as error:
-            raise SystemExit(f"--run {run}: {error}") from None
+        mask_iou.check_model_fits(model, samples, height_limit, f"--run {run}")
         loaded[os.path.basename(os.path.normpath(run))] = (model, params)
     if len(loaded) != len(runs):
         raise SystemExit(f"--run: two runs share a folder name ({runs}); the report names each by it")
@@ -110,11 +103,9 @@ def relabel_cells(labeller, key: jax.Array, states, samples: dataset.Samples, ce
 def scores(predicted: np.ndarray, probability: np.ndarray | None, fresh: np.ndarray) -> dict:
     """Denoised-class scores of a boolean mask against the fresh probabilities; mean |dP| if a probability."""
     truth = fresh >= 0.5
-    both, either = int(np.sum(predicted & truth)), int(np.sum(predicted | truth))
-    unstable = ~truth
-    result = {"iou": both / max(either, 1), "agreement": float(np.mean(predicted == truth)),
-              "false_stable_rate": float(np.sum(predicted & unstable) / max(int(unstable.sum()), 1)),
-              "cells": int(truth.size)}
+    scored = mask_iou.classification(predicted, truth, np.ones(truth.shape, bool))
+    result = {"iou": scored["iou"], "agreement": float(np.mean(predicted == truth)),
+              "false_stable_rate": scored["false_stable_rate"], "cells": scored["cells"]}
     if probability is not None:
         result["mean_abs_dp"] = float(np.mean(np.abs(probability - fresh)))
     return result
@@ -142,8 +133,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.draws % args.mass_sets:
         parser.error(f"--mass-sets must divide --draws, got {args.mass_sets} and {args.draws}")
     low, high = args.mass_range
-    if not 0 < low <= high:
-        parser.error(f"--mass-range must satisfy 0 < MIN <= MAX (kg), got {low} {high}")
+    try:
+        EnvParams(box_mass_min=low, box_mass_max=high).validate()
+    except ValueError as error:
+        parser.error(f"--mass-range: {error}")
     if not os.path.exists(os.path.join(args.data, dataset.INDEX_NAME)):
         parser.error(f"--data {args.data}: not a dataset (no {dataset.INDEX_NAME})")
     try:

@@ -18,24 +18,17 @@ import argparse
 import os
 import sys
 
-import jax.numpy as jnp
 import numpy as np
 
-from palletjax import dataset, mask_model
-from palletjax.io import atomic_write_json
-from palletjax.types import EnvParams
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # mask_iou, run as a script or loaded by path
 
+import mask_iou  # noqa: E402
 
-def predict_with(model, params, samples: dataset.Samples, masses: mask_model.MassInputs, batch: int = 64) -> np.ndarray:
-    """(M, L, W) probability of every sample at `masses` (host arrays), fixed-size batches."""
-    predict = mask_model.compiled_predict(model.config)
-    out = []
-    for begin in range(0, len(samples), batch):
-        index = np.minimum(np.arange(begin, begin + batch), len(samples) - 1)
-        p = predict(params, jnp.asarray(samples.heightmap[index]), jnp.asarray(samples.box_dims[index]),
-                    mask_model.MassInputs(jnp.asarray(masses.box[index]), jnp.asarray(masses.top[index])))
-        out.append(np.asarray(p)[: min(batch, len(samples) - begin)])
-    return np.concatenate(out)
+from palletjax import dataset, mask_model  # noqa: E402
+from palletjax.io import atomic_write_json  # noqa: E402
+from palletjax.types import EnvParams  # noqa: E402
+
+BATCH = 64  # samples per forward pass
 
 
 def variants(masses: mask_model.MassInputs, low: float, high: float, seed: int) -> dict[str, mask_model.MassInputs]:
@@ -54,8 +47,7 @@ def variants(masses: mask_model.MassInputs, low: float, high: float, seed: int) 
 
 def compare(own: np.ndarray, other: np.ndarray, truth: np.ndarray, cells: np.ndarray, threshold: float) -> dict:
     def iou(p):
-        predicted, true = (p >= threshold)[cells], truth[cells]
-        return float(np.sum(predicted & true) / max(int(np.sum(predicted | true)), 1))
+        return mask_iou.classification(p >= threshold, truth, cells)["iou"]
 
     change = np.abs(other - own)[cells]
     return {"cells": int(cells.sum()), "mean_abs_dp": float(change.mean()), "max_abs_dp": float(change.max()),
@@ -76,8 +68,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="JSON")
     args = parser.parse_args(argv)
     low, high = args.mass_range
-    if not 0 < low <= high:
-        parser.error(f"--mass-range must satisfy 0 < MIN <= MAX (kg), got {low} {high}")
+    try:
+        EnvParams(box_mass_min=low, box_mass_max=high).validate()
+    except ValueError as error:
+        parser.error(f"--mass-range: {error}")
     if not os.path.isdir(args.run):
         parser.error(f"--run {args.run}: no such folder")
     try:
@@ -91,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--run {args.run}: its network reads no masses (extra_inputs {list(model.config.extra_inputs)})")
 
     masses = mask_model.sample_masses(samples)
-    own = predict_with(model, params, samples, masses)
+    own = mask_iou.learned_probability(model, params, samples, BATCH, masses=masses)
     truth = samples.probability >= 0.5
     groups = {"geometric": samples.geometric, "simulated": samples.geometric & samples.simulated}
     report = {"data": [os.path.abspath(d) for d in args.data], "run": os.path.abspath(args.run),
@@ -99,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
               "variants": {}}
     print(f"{len(samples)} samples; prediction at the stored masses against:")
     for name, other_masses in variants(masses, low, high, args.seed).items():
-        other = predict_with(model, params, samples, other_masses)
+        other = mask_iou.learned_probability(model, params, samples, BATCH, masses=other_masses)
         report["variants"][name] = {group: compare(own, other, truth, cells, args.threshold)
                                     for group, cells in groups.items()}
         m = report["variants"][name]["simulated"]
