@@ -1,0 +1,56 @@
+"""Copy dataset shards (samples and meta as stored) into a new dataset folder: every shard of the
+--relabelled folders, then every shard of the --base folders whose samples those do not all hold;
+--policies keeps only the shards those planners collected. How the relabelled training sets here were
+put together (paths under experiments/results/mask_h100b; relabelled with `palletjax relabel --add
+--draws 3 --engine c`, so K = 4 where relabelled and K = 1 elsewhere):
+
+  python experiments/results/mask_h100b/merge_shards.py OUT --base train --relabelled train_random_k4 \
+      --relabelled-after                                                                                # k4random
+  python experiments/results/mask_h100b/merge_shards.py /tmp/train_c_dh --base train_c --policies dbl hm
+  python experiments/results/mask_h100b/merge_shards.py /tmp/train_c_random --base train_c --policies random
+  python experiments/results/mask_h100b/merge_shards.py OUT --base train_c --relabelled train_c_dh_k4  # k4mass13, k4fullmass13
+  python experiments/results/mask_h100b/merge_shards.py OUT --base train train_c \
+      --relabelled train_random_k4 train_c_dh_k4 train_c_random_k4                                     # k4allmass13
+"""
+import argparse
+
+import numpy as np
+
+from palletjax import dataset
+from palletjax.io import as_tuples
+from palletjax.types import EnvConfig
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("out", help="the new dataset folder (must not hold shards yet)")
+    parser.add_argument("--base", nargs="+", required=True, help="dataset folders as collected")
+    parser.add_argument("--relabelled", nargs="*", default=[], help="folders whose shards replace the base's")
+    parser.add_argument("--policies", nargs="*", default=None, help="keep only shards of these planners")
+    parser.add_argument("--relabelled-after", action="store_true",
+                        help="the base's shards first (the sample order, and so the training batches, of k4random)")
+    args = parser.parse_args()
+    out = dataset.Dataset(args.out)
+    if len(out):
+        raise SystemExit(f"out: {args.out} already holds {len(out)} samples; give a new folder")
+    relabelled = [dataset.Dataset(path) for path in args.relabelled]
+    covered = set().union(*(folder.hashes() for folder in relabelled))
+    sources = [(folder, False) for folder in relabelled] + [(dataset.Dataset(path), True) for path in args.base]
+    for folder, from_base in sorted(sources, key=lambda source: source[1] != args.relabelled_after):
+        for entry in folder.shards:
+            meta = entry["meta"]
+            if args.policies is not None and meta["policy"] not in args.policies:
+                continue
+            arrays = folder.read_shard(entry)
+            if from_base and set(arrays["sample_hash"].tolist()) <= covered:
+                continue  # relabelled: taken from there
+            samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
+            out.append(samples, EnvConfig(**{k: as_tuples(v) for k, v in meta["env"].items()}), meta)
+    s = out.load()
+    counts = {str(src): {int(k): int(np.sum((s.source == src) & (s.num_draws == k))) for k in np.unique(s.num_draws)}
+              for src in np.unique(s.source)}
+    print(f"{len(s)} samples in {args.out}; by planner and K: {counts}")
+
+
+if __name__ == "__main__":
+    main()
