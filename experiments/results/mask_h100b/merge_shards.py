@@ -1,16 +1,18 @@
 """Copy dataset shards (samples and meta as stored) into a new dataset folder: every shard of the
 --relabelled folders, then every shard of the --base folders whose samples those do not all hold;
 --policies keeps only the shards those planners collected. How the relabelled training sets here were
-put together (paths under experiments/results/mask_h100b; relabelled with `palletjax relabel --add
---draws 3 --engine c`, so K = 4 where relabelled and K = 1 elsewhere):
+put together, run from the repository root (a bare folder name stands for
+experiments/results/mask_h100b/NAME; the relabelled folders came from `palletjax relabel --add --draws 3
+--engine c`, so K = 4 where relabelled and K = 1 elsewhere):
 
-  python experiments/results/mask_h100b/merge_shards.py OUT --base train --relabelled train_random_k4 \
-      --relabelled-after                                                                                # k4random
-  python experiments/results/mask_h100b/merge_shards.py /tmp/train_c_dh --base train_c --policies dbl hm
-  python experiments/results/mask_h100b/merge_shards.py /tmp/train_c_random --base train_c --policies random
-  python experiments/results/mask_h100b/merge_shards.py OUT --base train_c --relabelled train_c_dh_k4  # k4mass13, k4fullmass13
-  python experiments/results/mask_h100b/merge_shards.py OUT --base train train_c \
-      --relabelled train_random_k4 train_c_dh_k4 train_c_random_k4                                     # k4allmass13
+  M=experiments/results/mask_h100b/merge_shards.py
+  python $M /tmp/train_c_dh --base train_c --policies dbl hm          # what train_c_dh_k4 relabelled
+  python $M /tmp/train_c_random --base train_c --policies random      # what train_c_random_k4 relabelled
+  python $M /tmp/train_k4r --base train --relabelled train_random_k4 --relabelled-after   # k4random's data
+  python $M /tmp/train_c_k4 --base train_c --relabelled train_c_dh_k4
+      # train-mask --data train /tmp/train_c_k4: k4mass13 (the first 1,211 relabelled), k4fullmass13 (all 2,407)
+  python $M /tmp/train_c_k4all --base train_c --relabelled train_c_dh_k4 train_c_random_k4
+      # train-mask --data /tmp/train_k4r /tmp/train_c_k4all: k4allmass13
 """
 import argparse
 
