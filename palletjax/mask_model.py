@@ -851,8 +851,10 @@ def train(
     return TrainResult(best_params, history, step, best_epoch, stopped)
 
 
-def load_trained(directory: str, step: int | None = None) -> tuple[MaskModel, Any, dict]:
-    """-> (model, best params, saved JSON) from a `train` checkpoint folder."""
+def restore_training(directory: str, step: int | None = None) -> tuple[MaskModel, dict, dict]:
+    """-> (model, state, saved JSON) of a `train` checkpoint (default: the latest). state holds
+    "params" (the network as trained up to that step), "opt_state", "best_params" (the best epoch's
+    so far) and "step"."""
     with checkpoint.Checkpointer(directory, create=False) as checkpointer:
         saved = checkpointer.restore_config(step)
         model = MaskModel(MaskModelConfig.from_json(saved["model"]))
@@ -860,4 +862,10 @@ def load_trained(directory: str, step: int | None = None) -> tuple[MaskModel, An
         optimizer = make_optimizer(TrainConfig(**saved["train"]), steps_per_epoch=1)  # the state's structure only
         template = {"params": params, "opt_state": optimizer.init(params), "best_params": params, "step": 0}
         state, saved = checkpointer.restore(template, step)
+    return model, state, saved
+
+
+def load_trained(directory: str, step: int | None = None) -> tuple[MaskModel, Any, dict]:
+    """-> (model, best params, saved JSON) from a `train` checkpoint folder."""
+    model, state, saved = restore_training(directory, step)
     return model, state["best_params"], saved

@@ -466,6 +466,11 @@ def test_training_resumes_from_the_last_checkpoint(tmp_path):
     loaded_model, loaded_params, saved = mask_model.load_trained(run)
     assert loaded_model.config == TINY_MODEL and saved["epoch"] == 3
     assert_trees_equal(loaded_params, resumed.params)
+    # An earlier step's whole state: the network as trained to it, and the best epoch's up to it.
+    _, state, saved = mask_model.restore_training(run, step=4)
+    assert int(state["step"]) == 4 and saved["epoch"] == 2
+    assert_trees_equal(state["best_params"], first.params)
+    chex.assert_trees_all_equal_structs(state["params"], first.params)
     # Nothing left to do: a further call neither trains nor changes the step.
     again = mask_model.train(model, train, validation, config, checkpoint_dir=run, progress=False, log=None)
     assert again.step == 6 and len(again.history) == 3
