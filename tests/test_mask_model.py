@@ -466,11 +466,21 @@ def test_training_resumes_from_the_last_checkpoint(tmp_path):
     loaded_model, loaded_params, saved = mask_model.load_trained(run)
     assert loaded_model.config == TINY_MODEL and saved["epoch"] == 3
     assert_trees_equal(loaded_params, resumed.params)
-    # An earlier step's whole state: the network as trained to it, and the best epoch's up to it.
+    # A step's whole state: the network as trained to it, and the best epoch's up to it.
     _, state, saved = mask_model.restore_training(run, step=4)
     assert int(state["step"]) == 4 and saved["epoch"] == 2
     assert_trees_equal(state["best_params"], first.params)
-    chex.assert_trees_all_equal_structs(state["params"], first.params)
+    _, after_one, _ = mask_model.restore_training(run, step=2)  # after epoch 1, the best is the current
+    assert_trees_equal(after_one["params"], after_one["best_params"])
+    _, latest, _ = mask_model.restore_training(run)
+    changed = jax.tree.leaves(jax.tree.map(lambda a, b: not np.array_equal(a, b), state["params"], latest["params"]))
+    assert any(changed)  # epoch 3 trained on from step 4's current network
+    assert_trees_equal(latest["best_params"], resumed.params)
+    if resumed.best_epoch < 3:  # then the current network is not the best one
+        assert any(jax.tree.leaves(jax.tree.map(lambda a, b: not np.array_equal(a, b),
+                                                latest["params"], latest["best_params"])))
+    else:
+        assert_trees_equal(latest["params"], latest["best_params"])
     # Nothing left to do: a further call neither trains nor changes the step.
     again = mask_model.train(model, train, validation, config, checkpoint_dir=run, progress=False, log=None)
     assert again.step == 6 and len(again.history) == 3

@@ -1,17 +1,19 @@
 """Copy dataset shards (samples and meta as stored) into a new dataset folder: every shard of the
---relabelled folders, then every shard of the --base folders whose samples those do not all hold;
---policies keeps only the shards those planners collected. How the relabelled training sets here were
-put together, run from the repository root (a bare folder name stands for
-experiments/results/mask_h100b/NAME; the relabelled folders came from `palletjax relabel --add --draws 3
---engine c`, so K = 4 where relabelled and K = 1 elsewhere):
+--relabelled folders, then every shard of the --base folders whose samples those do not hold;
+--policies keeps only the shards those planners collected. A base shard the relabelled folders hold
+only part of is refused (`relabel` writes one shard for each shard it reads), and so is an input
+folder that is missing or empty. How the relabelled training sets were put together, from the
+repository root with R=experiments/results/mask_h100b (the relabelled folders came from `palletjax
+relabel --add --draws 3 --engine c`, so K = 4 where relabelled and K = 1 elsewhere):
 
-  M=experiments/results/mask_h100b/merge_shards.py
-  python $M /tmp/train_c_dh --base train_c --policies dbl hm          # what train_c_dh_k4 relabelled
-  python $M /tmp/train_c_random --base train_c --policies random      # what train_c_random_k4 relabelled
-  python $M /tmp/train_k4r --base train --relabelled train_random_k4 --relabelled-after   # k4random's data
-  python $M /tmp/train_c_k4 --base train_c --relabelled train_c_dh_k4
-      # train-mask --data train /tmp/train_c_k4: k4mass13 (the first 1,211 relabelled), k4fullmass13 (all 2,407)
-  python $M /tmp/train_c_k4all --base train_c --relabelled train_c_dh_k4 train_c_random_k4
+  M=$R/merge_shards.py
+  python $M /tmp/train_c_dh --base $R/train_c --policies dbl hm          # what train_c_dh_k4 relabelled
+  python $M /tmp/train_c_random --base $R/train_c --policies random      # what train_c_random_k4 relabelled
+  python $M /tmp/train_k4r --base $R/train --relabelled $R/train_random_k4 --relabelled-after   # k4random's
+  python $M /tmp/train_c_k4full --base $R/train_c --relabelled $R/train_c_dh_k4
+      # train-mask --data $R/train /tmp/train_c_k4full: k4fullmass13. k4mass13 trained on the same
+      # command's output when train_c_dh_k4 held its first 1,211 samples (6 of its 12 shards)
+  python $M /tmp/train_c_k4all --base $R/train_c --relabelled $R/train_c_dh_k4 $R/train_c_random_k4
       # train-mask --data /tmp/train_k4r /tmp/train_c_k4all: k4allmass13
 """
 import argparse
@@ -35,6 +37,10 @@ def main() -> None:
     out = dataset.Dataset(args.out)
     if len(out):
         raise SystemExit(f"out: {args.out} already holds {len(out)} samples; give a new folder")
+    for flag, paths in (("--base", args.base), ("--relabelled", args.relabelled)):
+        for path in paths:
+            if not len(dataset.Dataset(path)):
+                raise SystemExit(f"{flag}: {path} is not a dataset folder holding samples")
     relabelled = [dataset.Dataset(path) for path in args.relabelled]
     covered = set().union(*(folder.hashes() for folder in relabelled))
     sources = [(folder, False) for folder in relabelled] + [(dataset.Dataset(path), True) for path in args.base]
@@ -44,7 +50,10 @@ def main() -> None:
             if args.policies is not None and meta["policy"] not in args.policies:
                 continue
             arrays = folder.read_shard(entry)
-            if from_base and set(arrays["sample_hash"].tolist()) <= covered:
+            hashes = set(arrays["sample_hash"].tolist())
+            if from_base and hashes & covered:
+                if not hashes <= covered:
+                    raise SystemExit(f"--base: shard {entry['file']} of {folder.path} is only partly relabelled")
                 continue  # relabelled: taken from there
             samples = dataset.make_samples(**{name: arrays[name] for name in dataset.FIELDS})
             out.append(samples, EnvConfig(**{k: as_tuples(v) for k, v in meta["env"].items()}), meta)
