@@ -25,7 +25,7 @@ from palletjax.env import Palletization
 from palletjax.mask_model import MaskModel, MaskModelConfig, TrainConfig
 from palletjax.types import EnvConfig
 
-from conftest import assert_trees_equal, load_experiment
+from conftest import assert_trees_equal, load_experiment, trees_equal
 
 SCENE_CONFIG = EnvConfig(pallet_length=8, pallet_width=8, height_limit=8, box_sizes=((3, 3, 2), (2, 2, 2), (3, 2, 2)),
                          box_counts=(2, 2, 2))
@@ -402,12 +402,10 @@ def test_overfits_hand_built_scenes_to_iou_one_and_stops_early_on_the_best_epoch
     ious = [record["validation/iou"] for record in result.history]
     best = ious.index(1.0) + 1
     assert result.stopped_early and result.best_epoch == best and len(ious) == best + config.patience < config.epochs
-    template = {"params": result.params, "opt_state": optax.adam(1e-2).init(result.params),
-                "best_params": result.params, "step": 0}
-    state, saved = checkpoint.restore(run, template)
+    _, state, saved = mask_model.restore_training(run)
     assert saved["best_epoch"] == best
     assert_trees_equal(state["best_params"], result.params)
-    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state["params"]), jax.tree.leaves(result.params)))
+    assert not trees_equal(state["params"], result.params)
 
 
 def test_checkpoint_round_trip(tmp_path):
@@ -473,14 +471,10 @@ def test_training_resumes_from_the_last_checkpoint(tmp_path):
     _, after_one, _ = mask_model.restore_training(run, step=2)  # after epoch 1, the best is the current
     assert_trees_equal(after_one["params"], after_one["best_params"])
     _, latest, _ = mask_model.restore_training(run)
-    changed = jax.tree.leaves(jax.tree.map(lambda a, b: not np.array_equal(a, b), state["params"], latest["params"]))
-    assert any(changed)  # epoch 3 trained on from step 4's current network
+    assert not trees_equal(state["params"], latest["params"])  # epoch 3 trained on from step 4's current network
     assert_trees_equal(latest["best_params"], resumed.params)
-    if resumed.best_epoch < 3:  # then the current network is not the best one
-        assert any(jax.tree.leaves(jax.tree.map(lambda a, b: not np.array_equal(a, b),
-                                                latest["params"], latest["best_params"])))
-    else:
-        assert_trees_equal(latest["params"], latest["best_params"])
+    # the current network is the best one exactly when the last epoch was the best
+    assert trees_equal(latest["params"], latest["best_params"]) == (resumed.best_epoch == 3)
     # Nothing left to do: a further call neither trains nor changes the step.
     again = mask_model.train(model, train, validation, config, checkpoint_dir=run, progress=False, log=None)
     assert again.step == 6 and len(again.history) == 3
@@ -584,7 +578,7 @@ def test_without_validation_data_the_best_epoch_goes_by_training_loss_even_above
     assert result.history[0]["train/loss"] > 1.0
     assert result.best_epoch == 1 and not result.stopped_early
     initial = model.init(jax.random.PRNGKey(config.seed))
-    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(result.params), jax.tree.leaves(initial)))
+    assert not trees_equal(result.params, initial)
 
 
 def test_make_batch_with_symmetries_applies_mirror_samples():

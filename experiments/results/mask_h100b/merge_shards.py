@@ -37,13 +37,13 @@ def main() -> None:
     out = dataset.Dataset(args.out)
     if len(out):
         raise SystemExit(f"out: {args.out} already holds {len(out)} samples; give a new folder")
-    for flag, paths in (("--base", args.base), ("--relabelled", args.relabelled)):
-        for path in paths:
-            if not len(dataset.Dataset(path)):
-                raise SystemExit(f"{flag}: {path} is not a dataset folder holding samples")
-    relabelled = [dataset.Dataset(path) for path in args.relabelled]
+    base, relabelled = ([dataset.Dataset(path) for path in paths] for paths in (args.base, args.relabelled))
+    for flag, folders in (("--base", base), ("--relabelled", relabelled)):
+        for folder in folders:
+            if not len(folder):
+                raise SystemExit(f"{flag}: {folder.path} is not a dataset folder holding samples")
     covered = set().union(*(folder.hashes() for folder in relabelled))
-    sources = [(folder, False) for folder in relabelled] + [(dataset.Dataset(path), True) for path in args.base]
+    sources = [(folder, False) for folder in relabelled] + [(folder, True) for folder in base]
     for folder, from_base in sorted(sources, key=lambda source: source[1] != args.relabelled_after):
         for entry in folder.shards:
             meta = entry["meta"]
