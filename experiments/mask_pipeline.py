@@ -117,7 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant",
                         help="train-mask --lr-schedule")
-    parser.add_argument("--patience", type=int, default=5, help="epochs without a better validation IoU")
+    parser.add_argument("--patience", type=int, default=5, help="epochs without a better --select-on score")
+    parser.add_argument("--select-on", choices=["iou", "decided_iou", "loss"], default="iou",
+                        help="train-mask --select-on (decided_iou: the IoU without ties, for labels of few draws)")
     parser.add_argument("--augment", action="store_true", help="train-mask --augment: mirrored and transposed samples")
     parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128])
     parser.add_argument("--extra-inputs", nargs="*", default=["support", "slack", "resting"], metavar="NAME",
@@ -190,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         code = cli.main(["train-mask", "--data", os.path.join(args.out, "train"), "--out", run, "--epochs",
                          str(args.epochs), "--batch-size", str(args.batch_size), "--lr", str(args.lr),
                          "--patience", str(args.patience), "--lr-schedule", args.lr_schedule,
+                         "--select-on", args.select_on,
                          "--features", *map(str, args.features),
                          "--seed", str(args.seed), *(["--augment"] if args.augment else []), *extra])
         summary["train_seconds" + suffix] = time.perf_counter() - start

@@ -361,7 +361,8 @@ def relabel(args: argparse.Namespace) -> int:
 
 
 def train_mask(args: argparse.Namespace) -> int:
-    """Train the U-Net mask on a dataset's train split, early-stopping on validation IoU; resumes from --out."""
+    """Train the U-Net mask on a dataset's train split, early-stopping on validation IoU (or --select-on);
+    resumes from --out."""
     _check_ranges(args, {"epochs": (1, None), "batch_size": (1, None), "patience": (1, None), "seed": SEED_RANGE})
     if not args.lr > 0:
         raise ValueError(f"--lr must be > 0, got {args.lr}")
@@ -391,7 +392,8 @@ def train_mask(args: argparse.Namespace) -> int:
                                               if args.extra_inputs else None)
     train_config = mask_model.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr,
                                           patience=args.patience, positive_weight=args.positive_weight,
-                                          seed=args.seed, augment=args.augment, lr_schedule=args.lr_schedule)
+                                          seed=args.seed, augment=args.augment, lr_schedule=args.lr_schedule,
+                                          select_on=args.select_on)
     print(f"data={' '.join(args.data)}: {len(train_samples)} train / {len(validation_samples)} validation samples "
           f"(split by episode; {shared} validation samples whose input training holds dropped), "
           f"grid {length}x{width}, H={model_config.height_limit}")
@@ -481,7 +483,11 @@ def build_parser() -> argparse.ArgumentParser:
     train_mask_parser.add_argument("--lr", type=float, default=1e-3)
     train_mask_parser.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant",
                                    help="cosine: decay the rate to 1 %% of --lr over --epochs (a resume needs the same --epochs)")
-    train_mask_parser.add_argument("--patience", type=int, default=5, help="epochs without a better validation IoU")
+    train_mask_parser.add_argument("--patience", type=int, default=5, help="epochs without a better --select-on score")
+    train_mask_parser.add_argument("--select-on", choices=["iou", "decided_iou", "loss"], default="iou",
+                                   help="what keeps an epoch and stops early: validation IoU (default), decided_iou "
+                                        "(the IoU without ties, cells exactly at 0.5: use with labels of few draws), "
+                                        "or loss (validation BCE)")
     train_mask_parser.add_argument("--positive-weight", type=float, default=1.0, help="BCE weight of the stable class")
     train_mask_parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128],
                                    help="U-Net channels per level (default 32 64 128)")

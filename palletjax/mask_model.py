@@ -17,7 +17,8 @@ the pad reads as a wall at the height limit) and the output is cropped back to (
 Loss and metrics count only geometrically feasible cells: the rest are infeasible by construction.
 
 Training (`train`) is the impure host loop: jitted steps over the train split, validation metrics
-each epoch, early stopping on validation IoU, and an orbax checkpoint (`checkpoint.py`) per epoch
+each epoch, early stopping on validation IoU (or on the IoU without ties, or the loss:
+`TrainConfig.select_on`), and an orbax checkpoint (`checkpoint.py`) per epoch
 that a later call resumes from.
 """
 
@@ -42,6 +43,7 @@ from palletjax import checkpoint, geometry
 from palletjax.types import EnvConfig, EnvState, Observation
 
 NUM_BINS = 10  # calibration bins over the predicted probability
+TIE_TOLERANCE = 1e-6  # |target - label threshold| below this is a tie (k / K in float32 is exact at 1/2)
 # Extra input planes, each per corner cell of the (heightmap, oriented box) pair, in [-1, 1]:
 EXTRA_INPUTS = {
     "support": "footprint cells at the resting height / footprint area",
@@ -58,6 +60,10 @@ MASS_INPUTS = {
 }
 MASS_SCALE = 10.0  # kg: EnvParams' default heaviest box
 LR_SCHEDULES = ("constant", "cosine")
+# What picks the kept epoch and drives early stopping: validation IoU (the issue's rule), the IoU
+# without ties (`finalize_metrics`: labels of few draws put many cells exactly at the threshold,
+# where IoU rewards leaning to stable), or the validation BCE against the soft targets.
+SELECT_ON = ("iou", "decided_iou", "loss")
 LR_FLOOR = 0.01  # a cosine schedule's last learning rate, as a fraction of the first
 
 
@@ -381,6 +387,10 @@ class MetricCounts(NamedTuple):
     bin_count: jax.Array  # (10,) cells per predicted-probability bin
     bin_predicted: jax.Array  # (10,) sum of predicted probability per bin
     bin_target: jax.Array  # (10,) sum of target probability per bin
+    # Ties: cells whose target is exactly the label threshold (2 stable draws of 4, 8 of 16), which
+    # count as stable; under few draws they are coin flips, and `decided_iou` leaves them out.
+    tie_true_stable: jax.Array  # () ties predicted stable (part of true_stable)
+    tie_false_unstable: jax.Array  # () ties predicted unstable (part of false_unstable)
 
 
 def metric_counts(probability: jax.Array, target: jax.Array, mask: jax.Array, threshold: float = 0.5,
@@ -392,6 +402,7 @@ def metric_counts(probability: jax.Array, target: jax.Array, mask: jax.Array, th
     weight = mask.astype(jnp.float32)
     predicted = probability >= threshold
     truth = target >= label_threshold
+    tie = jnp.abs(target - label_threshold) < TIE_TOLERANCE
 
     def count(condition):
         return jnp.sum(jnp.where(condition & mask, 1.0, 0.0))
@@ -410,6 +421,8 @@ def metric_counts(probability: jax.Array, target: jax.Array, mask: jax.Array, th
         bin_count=jnp.sum(one_hot, axis=axes),
         bin_predicted=jnp.sum(one_hot * probability[..., None], axis=axes),
         bin_target=jnp.sum(one_hot * target[..., None], axis=axes),
+        tie_true_stable=count(predicted & tie),
+        tie_false_unstable=count(~predicted & tie),
     )
 
 
@@ -421,17 +434,23 @@ def finalize_metrics(counts: MetricCounts) -> dict:
     """Host: IoU of the stable class, precision, recall, false-stable rate, ECE and the reliability curve.
 
     false_stable_rate = FP / (FP + TN): the fraction of physically unstable cells predicted stable.
+    decided_iou: the IoU over the cells that are not ties (target exactly at the label threshold);
+    tie_fraction: the share of cells that are.
     ECE = sum over bins of (cells in bin / cells) * |mean predicted - mean target|, 10 equal bins.
     """
     c = jax.tree.map(lambda x: np.asarray(x, np.float64), counts)
     tp, fp, fn, tn = c.true_stable, c.false_stable, c.false_unstable, c.true_unstable
     cells = tp + fp + fn + tn
+    decided_tp, decided_fn = tp - c.tie_true_stable, fn - c.tie_false_unstable
     filled = c.bin_count > 0
     mean_predicted = np.where(filled, c.bin_predicted / np.maximum(c.bin_count, 1), np.nan)
     mean_target = np.where(filled, c.bin_target / np.maximum(c.bin_count, 1), np.nan)
     gaps = np.where(filled, np.abs(np.nan_to_num(mean_predicted) - np.nan_to_num(mean_target)), 0.0)
     return {
         "iou": float(tp / max(1.0, tp + fp + fn)) if tp + fp + fn > 0 else 1.0,
+        "decided_iou": (float(decided_tp / max(1.0, decided_tp + fp + decided_fn))
+                        if decided_tp + fp + decided_fn > 0 else 1.0),
+        "tie_fraction": float((c.tie_true_stable + c.tie_false_unstable) / max(1.0, cells)),
         "precision": float(tp / max(1.0, tp + fp)),
         "recall": float(tp / max(1.0, tp + fn)),
         "false_stable_rate": float(fp / max(1.0, fp + tn)),
@@ -461,7 +480,7 @@ class TrainConfig:
     epochs: int = 30
     batch_size: int = 64
     learning_rate: float = 1e-3
-    patience: int = 5  # epochs without a better validation IoU before stopping
+    patience: int = 5  # epochs without a better selection score (`select_on`) before stopping
     positive_weight: float = 1.0  # weight of the stable class in the BCE
     seed: int = 0  # parameter init, per-epoch shuffles and symmetries
     # Each training sample mirrored in x and / or y, and transposed on a square pallet, at random
@@ -470,6 +489,7 @@ class TrainConfig:
     # "constant", or "cosine": the learning rate decays from learning_rate to LR_FLOOR of it over
     # `epochs` epochs (a cosine run resumes only with the same epochs, since they set the decay)
     lr_schedule: str = "constant"
+    select_on: str = "iou"  # one of SELECT_ON; without validation data, the training loss decides
 
     def __post_init__(self) -> None:
         for name, low in (("epochs", 1), ("batch_size", 1), ("patience", 1), ("seed", 0)):
@@ -482,6 +502,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.positive_weight must be > 0, got {self.positive_weight!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.select_on not in SELECT_ON:
+            raise ValueError(f"TrainConfig.select_on must be one of {SELECT_ON}, got {self.select_on!r}")
 
 
 class Batch(NamedTuple):
@@ -681,12 +703,12 @@ def evaluate(model: MaskModel, params, data, batch_size: int = 256) -> dict:
         total = counts if total is None else add_counts(total, counts)
     if total is None:
         zeros = jnp.zeros(())
-        total = MetricCounts(zeros, zeros, zeros, zeros, zeros, *(jnp.zeros(NUM_BINS),) * 3)
+        total = MetricCounts(zeros, zeros, zeros, zeros, zeros, *(jnp.zeros(NUM_BINS),) * 3, zeros, zeros)
     return finalize_metrics(total)
 
 
 class TrainResult(NamedTuple):
-    params: Any  # the best parameters by validation IoU
+    params: Any  # the best parameters by the selection score (TrainConfig.select_on)
     history: list  # one dict per epoch: train loss, validation metrics
     step: int  # optimiser steps taken in all (across resumes)
     best_epoch: int  # 1-based epoch of `params`
@@ -758,7 +780,8 @@ def train(
     params = model.init(jax.random.PRNGKey(config.seed))
     opt_state = optimizer.init(params)
     best_params, history, step, start_epoch = params, [], 0, 0
-    best_iou, best_epoch, stale = None, 0, 0  # best_iou: validation IoU, or -train loss without validation
+    # best_score: higher is better (validation IoU, IoU without ties, or -loss; -train loss without validation)
+    best_score, best_epoch, stale = None, 0, 0
     validation_count = len(validation_data.heightmap) if validation_data is not None else 0
     # extra_config as the checkpoint's JSON gives it back (tuples as lists, numpy values as numbers)
     extra = json.loads(json.dumps(extra_config or {}, default=_json_value))
@@ -791,7 +814,8 @@ def train(
         state, saved = checkpointer.restore(template)
         params, opt_state, best_params = state["params"], state["opt_state"], state["best_params"]
         step = int(state["step"])
-        history, best_iou = saved["history"], saved["best_iou"]
+        history = saved["history"]
+        best_score = saved.get("best_score", saved.get("best_iou"))  # older checkpoints: "best_iou"
         best_epoch, stale, start_epoch = saved["best_epoch"], saved["stale_epochs"], saved["epoch"]
         if log:
             log(f"resumed from {checkpoint_dir} at epoch {start_epoch}, step {step}")
@@ -818,17 +842,19 @@ def train(
         if validation_count:
             metrics = evaluate(model, params, validation_data, config.batch_size)
             record.update({f"validation/{name}": value for name, value in metrics.items()})
-            iou = metrics["iou"]
+            score = -metrics["loss"] if config.select_on == "loss" else metrics[config.select_on]
         else:  # no validation split: judge by training loss
-            iou = -train_loss
-        if best_iou is None or iou > best_iou:
-            best_iou, best_epoch, stale, best_params = iou, epoch + 1, 0, params
+            score = -train_loss
+        if best_score is None or score > best_score:
+            best_score, best_epoch, stale, best_params = score, epoch + 1, 0, params
         else:
             stale += 1
         stopped = stale >= config.patience
         history.append(record)
         if log:
             shown = f"validation IoU {record['validation/iou']:.4f}" if validation_count else "no validation"
+            if validation_count and config.select_on != "iou":
+                shown += f", {config.select_on} {record['validation/' + config.select_on]:.4f}"
             log(f"epoch {epoch + 1}: train loss {train_loss:.4f}, {shown}, best epoch {best_epoch}")
         if checkpointer is not None:
             checkpointer.save(
@@ -840,7 +866,7 @@ def train(
                     "extra": extra,
                     "history": history,
                     "epoch": epoch + 1,
-                    "best_iou": best_iou,
+                    "best_score": best_score,
                     "best_epoch": best_epoch,
                     "stale_epochs": stale,
                     "samples": resumable["samples"],

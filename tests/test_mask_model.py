@@ -361,6 +361,8 @@ def test_metrics_hand_computed():
     assert metrics["precision"] == pytest.approx(2 / 3)
     assert metrics["recall"] == pytest.approx(2 / 3)
     assert metrics["false_stable_rate"] == pytest.approx(1 / 3)  # FP / (FP + TN)
+    # Cell 1 (target 0.5, predicted stable) is a tie: without it, TP 1, FP 1, FN 1.
+    assert metrics["decided_iou"] == pytest.approx(1 / 3) and metrics["tie_fraction"] == pytest.approx(1 / 6)
     # Bins (mid-bin values, clear of float edges): 0.95 -> 9 (target 1), 0.65 -> 6 (0.5), 0.75 -> 7 (0),
     # 0.25 -> 2 (1), 0.15 -> 1 (0), 0.35 -> 3 (0.25); one cell each, so ECE is the mean gap.
     expected_ece = (0.05 + 0.15 + 0.75 + 0.75 + 0.15 + 0.1) / 6
@@ -378,6 +380,7 @@ def test_metrics_hand_computed():
     strict = mask_model.finalize_metrics(counts(predicted, target, mask, 0.7))
     assert strict["cells"] == 6 and strict["stable_fraction"] == pytest.approx(3 / 6)  # 1.0, 0.5, 1.0
     assert strict["iou"] == pytest.approx(1 / 4) and strict["false_stable_rate"] == pytest.approx(1 / 3)
+    assert strict["decided_iou"] == pytest.approx(1 / 3)  # the tie is now a false unstable, left out
     # A perfectly calibrated, perfectly separated prediction.
     perfect = mask_model.finalize_metrics(counts(target, target, mask))
     assert perfect["iou"] == 1.0 and perfect["false_stable_rate"] == 0.0 and perfect["ece"] == pytest.approx(0.0)
@@ -491,13 +494,14 @@ def test_training_resumes_from_the_last_checkpoint(tmp_path):
     wider = MaskModel(dataclasses.replace(TINY_MODEL, extra_inputs=("support",), max_footprint=3))
     with pytest.raises(ValueError, match=r"is for model .*not .*'extra_inputs': \['support'\]"):
         mask_model.train(wider, train, validation, config, checkpoint_dir=run, progress=False, log=None)
-    # A checkpoint from before `augment`, `positive_weight` and `lr_schedule` existed resumes as the
-    # defaults it had.
+    # A checkpoint from before `augment`, `positive_weight`, `lr_schedule` and `select_on` existed
+    # (its best score then named "best_iou") resumes as the defaults it had.
     with checkpoint.Checkpointer(run) as checkpointer:
         saved = checkpointer.restore_config()
     assert saved["train"]["augment"] is False
     older = {**saved, "train": {k: v for k, v in saved["train"].items()
-                                if k not in ("augment", "positive_weight", "lr_schedule")}}
+                                if k not in ("augment", "positive_weight", "lr_schedule", "select_on")}}
+    older["best_iou"] = older.pop("best_score")
     old_run = str(tmp_path / "old")
     template = {"params": resumed.params, "opt_state": optax.adam(3e-3).init(resumed.params),
                 "best_params": resumed.params, "step": 0}
@@ -569,6 +573,32 @@ def test_a_cosine_schedule_decays_the_rate_over_the_epochs_and_resumes_only_with
     assert_trees_equal(loaded_params, resumed.params)
 
 
+def test_select_on_keeps_the_epoch_its_own_score_ranks_first():
+    scenes = hand_built_scenes(16)
+    # Validation: the same scenes with half of the unstable cells made ties (target 0.5), which IoU
+    # counts as stable: as the network learns them unstable, IoU falls and decided_iou rises.
+    probability = scenes.probability.copy()
+    ties = (np.random.default_rng(1).random(probability.shape) < 0.5) & (probability == 0.0) & scenes.geometric
+    probability[ties] = 0.5
+    validation = dataclasses.replace(scenes, probability=probability)
+    model = MaskModel(TINY_MODEL)
+    config = TrainConfig(epochs=20, batch_size=8, learning_rate=1e-2, patience=100)
+    results = {rule: mask_model.train(model, scenes, validation, dataclasses.replace(config, select_on=rule),
+                                      progress=False, log=None) for rule in mask_model.SELECT_ON}
+    history = results["iou"].history
+    assert 0.1 < history[-1]["validation/tie_fraction"] < 0.2
+    for rule, result in results.items():
+        # the rule picks an epoch; it does not change the training (all but the timing alike)
+        assert all({**mine, "train/samples_per_second": 0} == {**theirs, "train/samples_per_second": 0}
+                   for mine, theirs in zip(result.history, history, strict=True))
+        scores = [-record["validation/loss"] if rule == "loss" else record[f"validation/{rule}"] for record in history]
+        assert result.best_epoch == int(np.argmax(scores)) + 1, (rule, scores)
+    # The three rules keep different epochs here, so this test tells them apart.
+    assert len({result.best_epoch for result in results.values()}) == 3, {r: v.best_epoch for r, v in results.items()}
+    with pytest.raises(ValueError, match=r"TrainConfig.select_on must be one of \('iou', 'decided_iou', 'loss'\), got 'f1'"):
+        TrainConfig(select_on="f1")
+
+
 def test_without_validation_data_the_best_epoch_goes_by_training_loss_even_above_one():
     scenes = hand_built_scenes(4, seed=3)
     model = MaskModel(TINY_MODEL)
@@ -631,11 +661,12 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert "extra_inputs must be distinct names from ['resting', 'slack', 'support', 'box_mass', 'top_mass']" in capsys.readouterr().err
     extra_run = str(tmp_path / "run_extra")
     assert main([*argv[:4], extra_run, *argv[5:], "--extra-inputs", "support", "slack", "--augment",
-                 "--lr-schedule", "cosine"]) == 0
+                 "--lr-schedule", "cosine", "--select-on", "decided_iou"]) == 0
     saved = json.load(open(os.path.join(extra_run, "metrics.json")))["model"]
     assert saved["extra_inputs"] == ["support", "slack"] and saved["max_footprint"] == 3
     saved_train = json.load(open(os.path.join(extra_run, "metrics.json")))["train"]
     assert saved_train["augment"] is True and saved_train["lr_schedule"] == "cosine"
+    assert saved_train["select_on"] == "decided_iou"
 
     # The measurement script runs on the result: every mask against both label kinds, JSON out.
     mask_iou = load_experiment("mask_iou")
@@ -759,7 +790,8 @@ def test_mask_pipeline_trains_and_scores_data_labelled_elsewhere(tmp_path):
     pipeline = load_experiment("mask_pipeline")
     # The network, learning rate and batch size of the train-mask test: its compiled steps are reused.
     assert pipeline.main(["--out", str(out), "--collect", "--epochs", "1", "--batch-size", "2", "--lr", "3e-3",
-                          "--features", "16", "32", "--extra-inputs", "support", "slack"]) == 0
+                          "--features", "16", "32", "--extra-inputs", "support", "slack", "--select-on", "loss"]) == 0
+    assert json.load(open(out / "run" / "metrics.json"))["train"]["select_on"] == "loss"  # passed to train-mask
     for name, extra in (("mask_iou", []), ("mask_iou_extra", ["support", "slack"])):
         for symmetries in (False, True):
             report = json.load(open(out / (name + ("_symmetries" if symmetries else "") + ".json")))

@@ -13,7 +13,11 @@ _, state, saved = restore_training(run, step)
 epoch = saved["epoch"]
 record = saved["history"][epoch - 1]  # that epoch's validation metrics, as training logged them
 state["best_params"] = state["params"]
-saved.update(best_epoch=epoch, best_iou=record.get("validation/iou"), stale_epochs=0)
+select_on = saved["train"].get("select_on", "iou")  # older runs: validation IoU
+value = record.get(f"validation/{select_on}")
+saved.pop("best_iou", None)  # older checkpoints' name for best_score
+saved.update(best_epoch=epoch, stale_epochs=0,
+             best_score=None if value is None else -value if select_on == "loss" else value)
 checkpoint.save(out, step, state, saved)
 with open(f"{run}/metrics.json") as file:
     metrics = json.load(file)
