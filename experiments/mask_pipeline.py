@@ -118,8 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant",
                         help="train-mask --lr-schedule")
     parser.add_argument("--patience", type=int, default=5, help="epochs without a better --select-on score")
-    parser.add_argument("--select-on", choices=["iou", "decided_iou", "loss"], default="iou",
-                        help="train-mask --select-on (decided_iou: the IoU without ties, for labels of few draws)")
+    parser.add_argument("--select-on", choices=["decided_iou", "iou", "loss"], default="decided_iou",
+                        help="train-mask --select-on (decided_iou: validation IoU without ties)")
     parser.add_argument("--augment", action="store_true", help="train-mask --augment: mirrored and transposed samples")
     parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128])
     parser.add_argument("--extra-inputs", nargs="*", default=["support", "slack", "resting"], metavar="NAME",

@@ -361,8 +361,8 @@ def relabel(args: argparse.Namespace) -> int:
 
 
 def train_mask(args: argparse.Namespace) -> int:
-    """Train the U-Net mask on a dataset's train split, early-stopping on validation IoU (or --select-on);
-    resumes from --out."""
+    """Train the U-Net mask on a dataset's train split, early-stopping on validation IoU without ties (or
+    --select-on); resumes from --out."""
     _check_ranges(args, {"epochs": (1, None), "batch_size": (1, None), "patience": (1, None), "seed": SEED_RANGE})
     if not args.lr > 0:
         raise ValueError(f"--lr must be > 0, got {args.lr}")
@@ -411,7 +411,8 @@ def train_mask(args: argparse.Namespace) -> int:
     if len(validation_samples):
         report["validation"] = mask_model.evaluate(model, result.params, validation_samples, args.batch_size)
         metrics = report["validation"]
-        print(f"  best epoch {result.best_epoch}: validation IoU {metrics['iou']:.4f}, precision "
+        print(f"  best epoch {result.best_epoch}: validation IoU {metrics['iou']:.4f} (without ties "
+              f"{metrics['decided_iou']:.4f}), precision "
               f"{metrics['precision']:.4f}, recall {metrics['recall']:.4f}, false-stable "
               f"{metrics['false_stable_rate']:.4f}, ECE {metrics['ece']:.4f}")
     atomic_write_json(os.path.join(args.out, "metrics.json"), report)
@@ -484,10 +485,10 @@ def build_parser() -> argparse.ArgumentParser:
     train_mask_parser.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant",
                                    help="cosine: decay the rate to 1 %% of --lr over --epochs (a resume needs the same --epochs)")
     train_mask_parser.add_argument("--patience", type=int, default=5, help="epochs without a better --select-on score")
-    train_mask_parser.add_argument("--select-on", choices=["iou", "decided_iou", "loss"], default="iou",
-                                   help="what keeps an epoch and stops early: validation IoU (default), decided_iou "
-                                        "(the IoU without ties, cells exactly at 0.5: use with labels of few draws), "
-                                        "or loss (validation BCE)")
+    train_mask_parser.add_argument("--select-on", choices=["decided_iou", "iou", "loss"], default="decided_iou",
+                                   help="what keeps an epoch and stops early: decided_iou (default: validation IoU "
+                                        "without ties, the cells whose label is exactly 0.5, which IoU counts as "
+                                        "stable), iou (with them), or loss (validation BCE)")
     train_mask_parser.add_argument("--positive-weight", type=float, default=1.0, help="BCE weight of the stable class")
     train_mask_parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128],
                                    help="U-Net channels per level (default 32 64 128)")

@@ -17,8 +17,8 @@ the pad reads as a wall at the height limit) and the output is cropped back to (
 Loss and metrics count only geometrically feasible cells: the rest are infeasible by construction.
 
 Training (`train`) is the impure host loop: jitted steps over the train split, validation metrics
-each epoch, early stopping on validation IoU (or on the IoU without ties, or the loss:
-`TrainConfig.select_on`), and an orbax checkpoint (`checkpoint.py`) per epoch
+each epoch, early stopping on validation IoU without ties (cells whose label is exactly 0.5; or on
+the IoU, or the loss: `TrainConfig.select_on`), and an orbax checkpoint (`checkpoint.py`) per epoch
 that a later call resumes from.
 """
 
@@ -60,10 +60,15 @@ MASS_INPUTS = {
 }
 MASS_SCALE = 10.0  # kg: EnvParams' default heaviest box
 LR_SCHEDULES = ("constant", "cosine")
-# What picks the kept epoch and drives early stopping: validation IoU (the issue's rule), the IoU
-# without ties (`finalize_metrics`: labels of few draws put many cells exactly at the threshold,
-# where IoU rewards leaning to stable), or the validation BCE against the soft targets.
-SELECT_ON = ("iou", "decided_iou", "loss")
+# What picks the kept epoch and drives early stopping: validation IoU, the IoU without ties
+# (`finalize_metrics`), or the validation BCE against the soft targets. The default is the IoU without
+# ties: with labels of an even number of draws a tie (2 stable draws of 4) counts as stable, so IoU
+# rewards an epoch that leans to stable (README, "The boxes' masses": 2.7 % of the validation cells
+# moved the kept epoch to one with 4x the held-out false-stable rate); with single-draw labels, which
+# have no ties, the two are the same.
+SELECT_ON = ("decided_iou", "iou", "loss")
+# What a checkpoint that lacks a TrainConfig field was trained with, where that differs from today's default.
+LEGACY_TRAIN_DEFAULTS = {"select_on": "iou"}
 LR_FLOOR = 0.01  # a cosine schedule's last learning rate, as a fraction of the first
 
 
@@ -489,7 +494,7 @@ class TrainConfig:
     # "constant", or "cosine": the learning rate decays from learning_rate to LR_FLOOR of it over
     # `epochs` epochs (a cosine run resumes only with the same epochs, since they set the decay)
     lr_schedule: str = "constant"
-    select_on: str = "iou"  # one of SELECT_ON; without validation data, the training loss decides
+    select_on: str = "decided_iou"  # one of SELECT_ON; without validation data, the training loss decides
 
     def __post_init__(self) -> None:
         for name, low in (("epochs", 1), ("batch_size", 1), ("patience", 1), ("seed", 0)):
@@ -800,8 +805,8 @@ def train(
                 f"checkpoint in {checkpoint_dir} is for model {saved['model']}, not {model.config.to_json()}"
             )
         # A field older checkpoints lack had its default then (augment False, positive_weight 1.0,
-        # lr_schedule "constant").
-        defaults = dataclasses.asdict(TrainConfig())
+        # lr_schedule "constant", select_on "iou").
+        defaults = {**dataclasses.asdict(TrainConfig()), **LEGACY_TRAIN_DEFAULTS}
         saved_resumable = _resumable({name: saved["train"].get(name, defaults[name]) for name in train_settings},
                                      saved.get("extra", {}), saved.get("samples", [count, validation_count]))
         differ = {name: (saved_resumable.get(name), resumable.get(name))

@@ -507,8 +507,12 @@ def test_training_resumes_from_the_last_checkpoint(tmp_path):
                 "best_params": resumed.params, "step": 0}
     state, _ = checkpoint.restore(run, template)
     checkpoint.save(old_run, 6, state, older)
-    longer = mask_model.train(model, train, validation, dataclasses.replace(config, epochs=4), checkpoint_dir=old_run,
-                              progress=False, log=None)
+    # It was trained on validation IoU then: resuming it on today's default rule would be another run.
+    with pytest.raises(ValueError, match=r"other settings or data.*'train.select_on': \('iou', 'decided_iou'\)"):
+        mask_model.train(model, train, validation, dataclasses.replace(config, epochs=4), checkpoint_dir=old_run,
+                         progress=False, log=None)
+    longer = mask_model.train(model, train, validation, dataclasses.replace(config, epochs=4, select_on="iou"),
+                              checkpoint_dir=old_run, progress=False, log=None)
     assert longer.step == 8 and len(longer.history) == 4
 
 
@@ -595,7 +599,7 @@ def test_select_on_keeps_the_epoch_its_own_score_ranks_first():
         assert result.best_epoch == int(np.argmax(scores)) + 1, (rule, scores)
     # The three rules keep different epochs here, so this test tells them apart.
     assert len({result.best_epoch for result in results.values()}) == 3, {r: v.best_epoch for r, v in results.items()}
-    with pytest.raises(ValueError, match=r"TrainConfig.select_on must be one of \('iou', 'decided_iou', 'loss'\), got 'f1'"):
+    with pytest.raises(ValueError, match=r"TrainConfig.select_on must be one of \('decided_iou', 'iou', 'loss'\), got 'f1'"):
         TrainConfig(select_on="f1")
 
 
@@ -661,12 +665,12 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert "extra_inputs must be distinct names from ['resting', 'slack', 'support', 'box_mass', 'top_mass']" in capsys.readouterr().err
     extra_run = str(tmp_path / "run_extra")
     assert main([*argv[:4], extra_run, *argv[5:], "--extra-inputs", "support", "slack", "--augment",
-                 "--lr-schedule", "cosine", "--select-on", "decided_iou"]) == 0
+                 "--lr-schedule", "cosine", "--select-on", "iou"]) == 0
     saved = json.load(open(os.path.join(extra_run, "metrics.json")))["model"]
     assert saved["extra_inputs"] == ["support", "slack"] and saved["max_footprint"] == 3
     saved_train = json.load(open(os.path.join(extra_run, "metrics.json")))["train"]
     assert saved_train["augment"] is True and saved_train["lr_schedule"] == "cosine"
-    assert saved_train["select_on"] == "decided_iou"
+    assert saved_train["select_on"] == "iou"
 
     # The measurement script runs on the result: every mask against both label kinds, JSON out.
     mask_iou = load_experiment("mask_iou")
