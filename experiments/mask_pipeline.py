@@ -44,7 +44,7 @@ from palletjax import cli, dataset
 from palletjax.env import Palletization
 from palletjax.heuristics import make_planner
 from palletjax.io import atomic_write_json
-from palletjax.mask_model import MaskModelConfig, TrainConfig
+from palletjax.mask_model import LR_SCHEDULES, SELECT_ON, MaskModelConfig, TrainConfig
 from palletjax.physics import PhysicsConfig, default_tiers
 from palletjax.types import EnvConfig
 
@@ -115,10 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant",
+    parser.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=TrainConfig.lr_schedule,
                         help="train-mask --lr-schedule")
     parser.add_argument("--patience", type=int, default=5, help="epochs without a better --select-on score")
-    parser.add_argument("--select-on", choices=["decided_iou", "iou", "loss"], default="decided_iou",
+    parser.add_argument("--select-on", choices=SELECT_ON, default=TrainConfig.select_on,
                         help="train-mask --select-on (decided_iou: validation IoU without ties)")
     parser.add_argument("--augment", action="store_true", help="train-mask --augment: mirrored and transposed samples")
     parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128])

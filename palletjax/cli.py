@@ -488,7 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_mask_parser.add_argument("--select-on", choices=["decided_iou", "iou", "loss"], default="decided_iou",
                                    help="what keeps an epoch and stops early: decided_iou (default: validation IoU "
                                         "without ties, the cells whose label is exactly 0.5, which IoU counts as "
-                                        "stable), iou (with them), or loss (validation BCE)")
+                                        "stable), iou (with them), or loss (validation BCE, unweighted)")
     train_mask_parser.add_argument("--positive-weight", type=float, default=1.0, help="BCE weight of the stable class")
     train_mask_parser.add_argument("--features", type=int, nargs="+", default=[32, 64, 128],
                                    help="U-Net channels per level (default 32 64 128)")

@@ -43,7 +43,7 @@ from palletjax import checkpoint, geometry
 from palletjax.types import EnvConfig, EnvState, Observation
 
 NUM_BINS = 10  # calibration bins over the predicted probability
-TIE_TOLERANCE = 1e-6  # |target - label threshold| below this is a tie (k / K in float32 is exact at 1/2)
+TIE_TOLERANCE = 1e-6  # a stable target less than this above the label threshold is a tie (k / K is exact at 1/2)
 # Extra input planes, each per corner cell of the (heightmap, oriented box) pair, in [-1, 1]:
 EXTRA_INPUTS = {
     "support": "footprint cells at the resting height / footprint area",
@@ -60,8 +60,10 @@ MASS_INPUTS = {
 }
 MASS_SCALE = 10.0  # kg: EnvParams' default heaviest box
 LR_SCHEDULES = ("constant", "cosine")
+LR_FLOOR = 0.01  # a cosine schedule's last learning rate, as a fraction of the first
 # What picks the kept epoch and drives early stopping: validation IoU, the IoU without ties
-# (`finalize_metrics`), or the validation BCE against the soft targets. The default is the IoU without
+# (`finalize_metrics`), or the validation BCE against the soft targets
+# (unweighted, as `finalize_metrics` gives it, whatever TrainConfig.positive_weight). The default is the IoU without
 # ties: with labels of an even number of draws a tie (2 stable draws of 4) counts as stable, so IoU
 # rewards an epoch that leans to stable (README, "The boxes' masses": 2.7 % of the validation cells
 # moved the kept epoch to one with 4x the held-out false-stable rate); with single-draw labels, which
@@ -69,7 +71,6 @@ LR_SCHEDULES = ("constant", "cosine")
 SELECT_ON = ("decided_iou", "iou", "loss")
 # What a checkpoint that lacks a TrainConfig field was trained with, where that differs from today's default.
 LEGACY_TRAIN_DEFAULTS = {"select_on": "iou"}
-LR_FLOOR = 0.01  # a cosine schedule's last learning rate, as a fraction of the first
 
 
 @dataclasses.dataclass(frozen=True)
@@ -392,7 +393,7 @@ class MetricCounts(NamedTuple):
     bin_count: jax.Array  # (10,) cells per predicted-probability bin
     bin_predicted: jax.Array  # (10,) sum of predicted probability per bin
     bin_target: jax.Array  # (10,) sum of target probability per bin
-    # Ties: cells whose target is exactly the label threshold (2 stable draws of 4, 8 of 16), which
+    # Ties: cells whose target is at the label threshold (at 0.5: 2 stable draws of 4, 8 of 16), which
     # count as stable; under few draws they are coin flips, and `decided_iou` leaves them out.
     tie_true_stable: jax.Array  # () ties predicted stable (part of true_stable)
     tie_false_unstable: jax.Array  # () ties predicted unstable (part of false_unstable)
@@ -407,7 +408,9 @@ def metric_counts(probability: jax.Array, target: jax.Array, mask: jax.Array, th
     weight = mask.astype(jnp.float32)
     predicted = probability >= threshold
     truth = target >= label_threshold
-    tie = jnp.abs(target - label_threshold) < TIE_TOLERANCE
+    # stable cells within TIE_TOLERANCE of the threshold (a pooled mean may land a hair above it), so
+    # ties are part of the true-stable and false-unstable counts by construction
+    tie = truth & (target < label_threshold + TIE_TOLERANCE)
 
     def count(condition):
         return jnp.sum(jnp.where(condition & mask, 1.0, 0.0))
@@ -439,8 +442,8 @@ def finalize_metrics(counts: MetricCounts) -> dict:
     """Host: IoU of the stable class, precision, recall, false-stable rate, ECE and the reliability curve.
 
     false_stable_rate = FP / (FP + TN): the fraction of physically unstable cells predicted stable.
-    decided_iou: the IoU over the cells that are not ties (target exactly at the label threshold);
-    tie_fraction: the share of cells that are.
+    decided_iou: the IoU over the cells that are not ties (target at the label threshold, which counts
+    as stable); tie_fraction: the share of cells that are.
     ECE = sum over bins of (cells in bin / cells) * |mean predicted - mean target|, 10 equal bins.
     """
     c = jax.tree.map(lambda x: np.asarray(x, np.float64), counts)
@@ -707,8 +710,7 @@ def evaluate(model: MaskModel, params, data, batch_size: int = 256) -> dict:
                                               masses=model.config.uses_masses))
         total = counts if total is None else add_counts(total, counts)
     if total is None:
-        zeros = jnp.zeros(())
-        total = MetricCounts(zeros, zeros, zeros, zeros, zeros, *(jnp.zeros(NUM_BINS),) * 3, zeros, zeros)
+        total = metric_counts(jnp.zeros((0,)), jnp.zeros((0,)), jnp.zeros((0,), bool))  # every count 0
     return finalize_metrics(total)
 
 
@@ -718,6 +720,17 @@ class TrainResult(NamedTuple):
     step: int  # optimiser steps taken in all (across resumes)
     best_epoch: int  # 1-based epoch of `params`
     stopped_early: bool
+
+
+def selection_score(metrics: dict, select_on: str) -> float:
+    """The score (higher is better) that keeps an epoch, from `finalize_metrics`' names (or the same
+    names after "validation/", as `train`'s history holds them)."""
+    if select_on not in SELECT_ON:
+        raise ValueError(f"select_on must be one of {SELECT_ON}, got {select_on!r}")
+    value = metrics.get(select_on, metrics.get(f"validation/{select_on}"))
+    if value is None:
+        raise KeyError(f"the metrics hold no {select_on!r} (nor 'validation/{select_on}')")
+    return -value if select_on == "loss" else value
 
 
 def num_batches(count: int, batch_size: int) -> int:
@@ -847,7 +860,7 @@ def train(
         if validation_count:
             metrics = evaluate(model, params, validation_data, config.batch_size)
             record.update({f"validation/{name}": value for name, value in metrics.items()})
-            score = -metrics["loss"] if config.select_on == "loss" else metrics[config.select_on]
+            score = selection_score(metrics, config.select_on)
         else:  # no validation split: judge by training loss
             score = -train_loss
         if best_score is None or score > best_score:

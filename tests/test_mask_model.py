@@ -6,6 +6,7 @@ Networks here are tiny (8-16 channels, an 8 x 8 grid) so each compiles in second
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import itertools
 import json
@@ -20,7 +21,7 @@ import optax
 import pytest
 
 from palletjax import checkpoint, dataset, geometry, mask_model
-from palletjax.cli import main
+from palletjax.cli import build_parser, main
 from palletjax.env import Palletization
 from palletjax.mask_model import MaskModel, MaskModelConfig, TrainConfig
 from palletjax.types import EnvConfig
@@ -375,12 +376,23 @@ def test_metrics_hand_computed():
         counts(predicted[:4], target[:4], mask[:4]),
         counts(predicted[4:], target[4:], mask[4:]),
     )
-    assert mask_model.finalize_metrics(halves)["ece"] == pytest.approx(metrics["ece"])
+    for name in ("ece", "iou", "decided_iou", "tie_fraction"):
+        assert mask_model.finalize_metrics(halves)[name] == pytest.approx(metrics[name])
     # A stricter prediction threshold moves predictions only: the labels stay at target >= 0.5.
     strict = mask_model.finalize_metrics(counts(predicted, target, mask, 0.7))
     assert strict["cells"] == 6 and strict["stable_fraction"] == pytest.approx(3 / 6)  # 1.0, 0.5, 1.0
     assert strict["iou"] == pytest.approx(1 / 4) and strict["false_stable_rate"] == pytest.approx(1 / 3)
     assert strict["decided_iou"] == pytest.approx(1 / 3)  # the tie is now a false unstable, left out
+    # A tie off the mask is no tie; a target a hair above 0.5 (a pooled mean's rounding) is one, and a
+    # hair below is an unstable cell, for IoU and decided_iou alike.
+    above, below = np.nextafter(np.float32(0.5), np.float32(1)), np.nextafter(np.float32(0.5), np.float32(0))
+    off = mask_model.finalize_metrics(counts(predicted, target.at[6].set(0.5), mask))
+    assert off["decided_iou"] == pytest.approx(1 / 3) and off["tie_fraction"] == pytest.approx(1 / 6)
+    for value, tie in ((above, True), (below, False)):
+        hair = mask_model.finalize_metrics(counts(predicted, target.at[1].set(value), mask))
+        assert hair["tie_fraction"] == pytest.approx(1 / 6 if tie else 0.0)
+        assert hair["iou"] == pytest.approx(2 / 4 if tie else 1 / 4)  # below: cell 1 is a false stable
+        assert hair["decided_iou"] == pytest.approx(1 / 3 if tie else 1 / 4)
     # A perfectly calibrated, perfectly separated prediction.
     perfect = mask_model.finalize_metrics(counts(target, target, mask))
     assert perfect["iou"] == 1.0 and perfect["false_stable_rate"] == 0.0 and perfect["ece"] == pytest.approx(0.0)
@@ -461,6 +473,9 @@ def test_training_resumes_from_the_last_checkpoint(tmp_path):
     assert "resumed" in logged[0] and "step 4" in logged[0]
     assert resumed.step == 6 and [r["epoch"] for r in resumed.history] == [1, 2, 3]
     assert resumed.history[:2] == first.history
+    # The best score so far survives the resume: the kept epoch is the best of all three.
+    scores = [mask_model.selection_score(record, config.select_on) for record in resumed.history]
+    assert resumed.best_epoch == int(np.argmax(scores)) + 1
     # The same as an uninterrupted run: same shuffles, same optimiser state.
     straight = mask_model.train(model, train, validation, config, progress=False, log=None)
     chex.assert_trees_all_close(resumed.params, straight.params, rtol=1e-5, atol=1e-6)
@@ -501,7 +516,8 @@ def test_training_resumes_from_the_last_checkpoint(tmp_path):
     assert saved["train"]["augment"] is False
     older = {**saved, "train": {k: v for k, v in saved["train"].items()
                                 if k not in ("augment", "positive_weight", "lr_schedule", "select_on")}}
-    older["best_iou"] = older.pop("best_score")
+    older.pop("best_score")
+    older["best_iou"] = 2.0  # above any IoU: if the resume reads it, no later epoch is kept
     old_run = str(tmp_path / "old")
     template = {"params": resumed.params, "opt_state": optax.adam(3e-3).init(resumed.params),
                 "best_params": resumed.params, "step": 0}
@@ -514,6 +530,14 @@ def test_training_resumes_from_the_last_checkpoint(tmp_path):
     longer = mask_model.train(model, train, validation, dataclasses.replace(config, epochs=4, select_on="iou"),
                               checkpoint_dir=old_run, progress=False, log=None)
     assert longer.step == 8 and len(longer.history) == 4
+    assert longer.best_epoch == saved["best_epoch"]
+    assert checkpoint.Checkpointer(old_run).restore_config()["best_score"] == 2.0
+    # Today's checkpoints: the best score so far is read back from "best_score".
+    current_run = str(tmp_path / "current")
+    checkpoint.save(current_run, 6, state, {**saved, "best_score": 2.0})
+    longer = mask_model.train(model, train, validation, dataclasses.replace(config, epochs=4),
+                              checkpoint_dir=current_run, progress=False, log=None)
+    assert longer.best_epoch == saved["best_epoch"] and len(longer.history) == 4
 
 
 def test_a_cosine_schedule_decays_the_rate_over_the_epochs_and_resumes_only_with_them(tmp_path):
@@ -601,6 +625,14 @@ def test_select_on_keeps_the_epoch_its_own_score_ranks_first():
     assert len({result.best_epoch for result in results.values()}) == 3, {r: v.best_epoch for r, v in results.items()}
     with pytest.raises(ValueError, match=r"TrainConfig.select_on must be one of \('decided_iou', 'iou', 'loss'\), got 'f1'"):
         TrainConfig(select_on="f1")
+
+
+def test_train_mask_offers_the_rules_and_defaults_of_train_config():
+    # cli.py imports mask_model only when a command runs, so it spells the choices out: kept in step here
+    commands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    actions = {action.dest: action for action in commands.choices["train-mask"]._actions}
+    for dest, choices in (("select_on", mask_model.SELECT_ON), ("lr_schedule", mask_model.LR_SCHEDULES)):
+        assert tuple(actions[dest].choices) == choices and actions[dest].default == getattr(TrainConfig, dest)
 
 
 def test_without_validation_data_the_best_epoch_goes_by_training_loss_even_above_one():

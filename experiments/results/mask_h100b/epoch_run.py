@@ -6,18 +6,18 @@ import json
 import sys
 
 from palletjax import checkpoint, io
-from palletjax.mask_model import restore_training
+from palletjax.mask_model import LEGACY_TRAIN_DEFAULTS, restore_training, selection_score
 
 run, step, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 _, state, saved = restore_training(run, step)
 epoch = saved["epoch"]
 record = saved["history"][epoch - 1]  # that epoch's validation metrics, as training logged them
 state["best_params"] = state["params"]
-select_on = saved["train"].get("select_on", "iou")  # older runs: validation IoU
-value = record.get(f"validation/{select_on}")
+select_on = saved["train"].get("select_on", LEGACY_TRAIN_DEFAULTS["select_on"])
 saved.pop("best_iou", None)  # older checkpoints' name for best_score
-saved.update(best_epoch=epoch, stale_epochs=0,
-             best_score=None if value is None else -value if select_on == "loss" else value)
+# without validation data, train keeps epochs by training loss
+score = selection_score(record, select_on) if "validation/loss" in record else -record["train/loss"]
+saved.update(best_epoch=epoch, stale_epochs=0, best_score=score)
 checkpoint.save(out, step, state, saved)
 with open(f"{run}/metrics.json") as file:
     metrics = json.load(file)
