@@ -62,8 +62,8 @@ MASS_SCALE = 10.0  # kg: EnvParams' default heaviest box
 LR_SCHEDULES = ("constant", "cosine")
 LR_FLOOR = 0.01  # a cosine schedule's last learning rate, as a fraction of the first
 # What picks the kept epoch and drives early stopping: validation IoU, the IoU without ties
-# (`finalize_metrics`), or the validation BCE against the soft targets
-# (unweighted, as `finalize_metrics` gives it, whatever TrainConfig.positive_weight). The default is the IoU without
+# (`finalize_metrics`), or the validation BCE against the soft targets (unweighted, as
+# `finalize_metrics` gives it, whatever TrainConfig.positive_weight). The default is the IoU without
 # ties: with labels of an even number of draws a tie (2 stable draws of 4) counts as stable, so IoU
 # rewards an epoch that leans to stable (README, "The boxes' masses": 2.7 % of the validation cells
 # moved the kept epoch to one with 4x the held-out false-stable rate); with single-draw labels, which
