@@ -722,14 +722,17 @@ class TrainResult(NamedTuple):
     stopped_early: bool
 
 
-def selection_score(metrics: dict, select_on: str) -> float:
-    """The score (higher is better) that keeps an epoch, from `finalize_metrics`' names (or the same
-    names after "validation/", as `train`'s history holds them)."""
+def selection_score(record: dict, select_on: str) -> float:
+    """The score (higher is better) that keeps an epoch, from its record in `train`'s history: the
+    validation metric `select_on` (the loss negated), or the negated training loss where the record
+    has no validation metrics (no validation data)."""
     if select_on not in SELECT_ON:
         raise ValueError(f"select_on must be one of {SELECT_ON}, got {select_on!r}")
-    value = metrics.get(select_on, metrics.get(f"validation/{select_on}"))
+    if "validation/loss" not in record:
+        return -record["train/loss"]
+    value = record.get(f"validation/{select_on}")
     if value is None:
-        raise KeyError(f"the metrics hold no {select_on!r} (nor 'validation/{select_on}')")
+        raise KeyError(f"the epoch's record holds no 'validation/{select_on}' (an older run's history?)")
     return -value if select_on == "loss" else value
 
 
@@ -860,9 +863,7 @@ def train(
         if validation_count:
             metrics = evaluate(model, params, validation_data, config.batch_size)
             record.update({f"validation/{name}": value for name, value in metrics.items()})
-            score = selection_score(metrics, config.select_on)
-        else:  # no validation split: judge by training loss
-            score = -train_loss
+        score = selection_score(record, config.select_on)  # without a validation split, the training loss
         if best_score is None or score > best_score:
             best_score, best_epoch, stale, best_params = score, epoch + 1, 0, params
         else:

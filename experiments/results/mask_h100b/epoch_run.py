@@ -15,9 +15,7 @@ record = saved["history"][epoch - 1]  # that epoch's validation metrics, as trai
 state["best_params"] = state["params"]
 select_on = saved["train"].get("select_on", LEGACY_TRAIN_DEFAULTS["select_on"])
 saved.pop("best_iou", None)  # older checkpoints' name for best_score
-# without validation data, train keeps epochs by training loss
-score = selection_score(record, select_on) if "validation/loss" in record else -record["train/loss"]
-saved.update(best_epoch=epoch, stale_epochs=0, best_score=score)
+saved.update(best_epoch=epoch, stale_epochs=0, best_score=selection_score(record, select_on))
 checkpoint.save(out, step, state, saved)
 with open(f"{run}/metrics.json") as file:
     metrics = json.load(file)
