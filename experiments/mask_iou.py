@@ -95,8 +95,8 @@ def learned_probability(model: mask_model.MaskModel, params, samples: dataset.Sa
     with mass inputs reads `masses` (host MassInputs of every sample), else the samples' own."""
     model.config.check_boxes(samples.box_dims, "the samples' box_dims")
     predict = mask_model.compiled_predict(model.config)  # compiled once per network config
-    if model.config.uses_masses and masses is None:
-        masses = mask_model.sample_masses(samples)
+    if model.config.uses_masses and (masses is None or (model.config.uses_slack and masses.slack is None)):
+        masses = mask_model.sample_masses(samples, slack=model.config.uses_slack)
     elif not model.config.uses_masses:
         masses = None
 
@@ -104,7 +104,7 @@ def learned_probability(model: mask_model.MaskModel, params, samples: dataset.Sa
         out = []
         for begin in range(0, len(heightmaps), batch_size):
             index = np.minimum(np.arange(begin, begin + batch_size), len(heightmaps) - 1)  # one shape: one trace
-            batch_masses = None if masses is None else mask_model.MassInputs(*(jnp.asarray(m[index]) for m in masses))
+            batch_masses = None if masses is None else jax.tree.map(jnp.asarray, masses.rows(index))
             p = predict(params, jnp.asarray(heightmaps[index]), jnp.asarray(boxes[index]), batch_masses)
             out.append(np.asarray(p)[: min(batch_size, len(heightmaps) - begin)])
         return np.concatenate(out)

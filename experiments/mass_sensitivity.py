@@ -35,13 +35,13 @@ def variants(masses: mask_model.MassInputs, low: float, high: float, seed: int) 
     """The other masses each sample is predicted at (the floor, top mass 0, stays 0)."""
     rng = np.random.default_rng(seed)
     placed = masses.top > 0
-    return {
-        "box_0.3x": mask_model.MassInputs(np.clip(masses.box * 0.3, low, high), masses.top),
-        "box_3x": mask_model.MassInputs(np.clip(masses.box * 3.0, low, high), masses.top),
-        "placed_lightest": mask_model.MassInputs(masses.box, np.where(placed, low, 0.0).astype(np.float32)),
-        "all_redrawn": mask_model.MassInputs(rng.uniform(low, high, masses.box.shape).astype(np.float32),
-                                             np.where(placed, rng.uniform(low, high, masses.top.shape), 0.0)
-                                             .astype(np.float32)),
+    return {  # the masses changed, the top boxes' support slack (if any) kept
+        "box_0.3x": masses._replace(box=np.clip(masses.box * 0.3, low, high)),
+        "box_3x": masses._replace(box=np.clip(masses.box * 3.0, low, high)),
+        "placed_lightest": masses._replace(top=np.where(placed, low, 0.0).astype(np.float32)),
+        "all_redrawn": masses._replace(box=rng.uniform(low, high, masses.box.shape).astype(np.float32),
+                                       top=np.where(placed, rng.uniform(low, high, masses.top.shape), 0.0)
+                                       .astype(np.float32)),
     }
 
 
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     if not model.config.uses_masses:
         parser.error(f"--run {args.run}: its network reads no masses (extra_inputs {list(model.config.extra_inputs)})")
 
-    masses = mask_model.sample_masses(samples)
+    masses = mask_model.sample_masses(samples, slack=model.config.uses_slack)
     own = mask_iou.learned_probability(model, params, samples, BATCH, masses=masses)
     truth = samples.probability >= 0.5
     groups = {"geometric": samples.geometric, "simulated": samples.geometric & samples.simulated}

@@ -267,14 +267,66 @@ def top_masses(
       placed_corner, placed_dims: (B, 3) int32 front-left-bottom cell and oriented dims of each placed
         box (EnvState's, nominal); placed_masses: (B,) float32 kg; num_placed: () int32, boxes in use.
       length, width: the grid (static).
-    A box placed later over a cell rests at or above every earlier box there, so the cell's top is
-    the last box in placement order whose footprint covers it.
     """
+    top = _top_index(placed_corner, placed_dims, num_placed, length, width)
+    return jnp.where(top >= 0, jnp.asarray(placed_masses, jnp.float32)[jnp.maximum(top, 0)], 0.0)
+
+
+def _top_index(placed_corner: jax.Array, placed_dims: jax.Array, num_placed: jax.Array,
+               length: int, width: int) -> jax.Array:
+    """(L, W) int32: the index of the placed box whose top each cell shows, -1 on the bare floor.
+    A box placed later over a cell rests at or above every earlier box there, so the cell's top is
+    the last box in placement order whose footprint covers it."""
     cells_x = jnp.arange(length)[None, :, None]
     cells_y = jnp.arange(width)[None, None, :]
     x, y = placed_corner[:, 0, None, None], placed_corner[:, 1, None, None]
     l, w = placed_dims[:, 0, None, None], placed_dims[:, 1, None, None]
     order = jnp.arange(placed_corner.shape[0])[:, None, None]
     covers = (cells_x >= x) & (cells_x < x + l) & (cells_y >= y) & (cells_y < y + w) & (order < num_placed)
-    top = jnp.max(jnp.where(covers, order, -1), axis=0)  # (L, W) index of the top box, -1: floor
-    return jnp.where(top >= 0, jnp.asarray(placed_masses, jnp.float32)[jnp.maximum(top, 0)], 0.0)
+    return jnp.max(jnp.where(covers, order, -1), axis=0)
+
+
+def placed_slacks(placed_corner: jax.Array, placed_dims: jax.Array, num_placed: jax.Array,
+                  length: int, width: int) -> jax.Array:
+    """(B,) float32 inches: how far each placed box's centre was inside the hull of the cells it
+    rested on when it was placed (`placement_features`' com_slack at its corner); +inf past num_placed.
+
+    Args as `top_masses`. The heightmap before box i is rebuilt from boxes 0..i-1 at their nominal
+    poses (a scan in placement order), and box i rested on the footprint cells at its corner's z.
+    """
+    cells_x = jnp.arange(length)[:, None] + 0.5  # cell centres, in
+    cells_y = jnp.arange(width)[None, :] + 0.5
+
+    def place(heightmap, box):
+        corner, dims, index = box
+        cover = footprint(corner[0], corner[1], dims, _grid_config(length, width))
+        supported = cover & (heightmap == corner[2])  # (L, W) the cells it rested on
+        centre_x = corner[0] + dims[0].astype(jnp.float32) / 2.0
+        centre_y = corner[1] + dims[1].astype(jnp.float32) / 2.0
+        slack = jnp.inf
+        for a, b in HULL_DIRECTIONS:  # the same circumscribing polygon as placement_features
+            reach = jnp.max(jnp.where(supported, a * cells_x + b * cells_y, -jnp.inf))
+            edge = reach + 0.5 * (abs(a) + abs(b)) - (a * centre_x + b * centre_y)
+            slack = jnp.minimum(slack, edge / float(np.hypot(a, b)))
+        in_use = index < num_placed
+        heightmap = jnp.where(cover & in_use, corner[2] + dims[2], heightmap)
+        return heightmap, jnp.where(in_use, slack, jnp.inf).astype(jnp.float32)
+
+    boxes = (placed_corner.astype(jnp.int32), placed_dims.astype(jnp.int32), jnp.arange(placed_corner.shape[0]))
+    _, slacks = jax.lax.scan(place, jnp.zeros((length, width), jnp.int32), boxes)
+    return slacks
+
+
+def top_slacks(placed_corner: jax.Array, placed_dims: jax.Array, num_placed: jax.Array,
+               length: int, width: int, floor: float) -> jax.Array:
+    """(L, W) float32 inches: `placed_slacks` of the placed box whose top each cell shows, `floor`
+    on the bare floor. Args as `top_masses`. A box that rested near its hull's edge shows a small
+    value over its whole top, which no heightmap shows: the support under a box is hidden by it."""
+    slacks = placed_slacks(placed_corner, placed_dims, num_placed, length, width)
+    top = _top_index(placed_corner, placed_dims, num_placed, length, width)
+    return jnp.where(top >= 0, slacks[jnp.maximum(top, 0)], jnp.float32(floor))
+
+
+def _grid_config(length: int, width: int) -> EnvConfig:
+    """The smallest EnvConfig with this grid: all `footprint` reads."""
+    return EnvConfig(pallet_length=length, pallet_width=width, box_counts=(1,), box_sizes=((1, 1, 1),))

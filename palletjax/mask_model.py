@@ -12,7 +12,9 @@ w / W, h / H broadcast over the grid. `extra_inputs` adds planes the geometry de
 signed distance inside the support hull, and the resting height; they cost one `placement_features`
 pass per mask and are measured against the 4 planes in the mask experiment. `MASS_INPUTS` add the
 boxes' masses, which no plane above holds though the labels depend on them: the box's mass, and the
-mass of the box topping each cell (`MassInputs`, from the state's placed boxes). The grid is padded up to a multiple of 2^depth (25 -> 28 for two poolings;
+mass of the box topping each cell (`MassInputs`, from the state's placed boxes). `STATE_INPUTS` add
+what the heightmap hides under each box: how well the box topping each cell was supported when it
+was placed (`top_slack`, from the same placed boxes). The grid is padded up to a multiple of 2^depth (25 -> 28 for two poolings;
 the pad reads as a wall at the height limit) and the output is cropped back to (L, W) logits.
 Loss and metrics count only geometrically feasible cells: the rest are infeasible by construction.
 
@@ -59,6 +61,12 @@ MASS_INPUTS = {
     "top_mass": "mass of the placed box whose top each grid cell shows (0 on the floor) / MASS_SCALE",
 }
 MASS_SCALE = 10.0  # kg: EnvParams' default heaviest box
+# A plane of the placed boxes' support, which the heightmap hides under each box: it needs `MassInputs`
+# with its `slack` field (`sample_masses(..., slack=True)`, `buffer_masses(..., slack=True)`).
+STATE_INPUTS = {
+    "top_slack": "how far the centre of the placed box whose top each cell shows was inside the hull of the "
+                 "cells it rested on, in, clipped to +-SLACK_SCALE, / SLACK_SCALE (1 on the floor)",
+}
 LR_SCHEDULES = ("constant", "cosine")
 LR_FLOOR = 0.01  # a cosine schedule's last learning rate, as a fraction of the first
 # What picks the kept epoch and drives early stopping: validation IoU, the IoU without ties
@@ -81,7 +89,7 @@ class MaskModelConfig:
     pallet_width: int = 25  # W, cells
     height_limit: int = 25  # H, inches: normalises heights
     features: tuple[int, ...] = (32, 64, 128)  # channels per level; len - 1 poolings
-    extra_inputs: tuple[str, ...] = ()  # names from EXTRA_INPUTS and MASS_INPUTS, planes after the paper's 4
+    extra_inputs: tuple[str, ...] = ()  # names from EXTRA_INPUTS, MASS_INPUTS and STATE_INPUTS, planes after the paper's 4
     # K, inches: bounds every box side the extra planes are computed for (None: the pallet's longer side)
     max_footprint: int | None = None
 
@@ -97,10 +105,12 @@ class MaskModelConfig:
                 raise ValueError(f"MaskModelConfig.{name} must be a positive integer, got {value!r}")
         if len(self.features) < 1 or any(not isinstance(f, int) or isinstance(f, bool) or f < 1 for f in self.features):
             raise ValueError(f"MaskModelConfig.features must be positive integers, got {self.features!r}")
-        unknown = [name for name in self.extra_inputs if name not in EXTRA_INPUTS and name not in MASS_INPUTS]
+        known = {**EXTRA_INPUTS, **MASS_INPUTS, **STATE_INPUTS}
+        unknown = [name for name in self.extra_inputs if name not in known]
         if unknown or len(set(self.extra_inputs)) != len(self.extra_inputs):
             raise ValueError(f"MaskModelConfig.extra_inputs must be distinct names from "
-                             f"{sorted(EXTRA_INPUTS) + sorted(MASS_INPUTS)}, got {self.extra_inputs!r}")
+                             f"{sorted(EXTRA_INPUTS) + sorted(MASS_INPUTS) + sorted(STATE_INPUTS)}, "
+                             f"got {self.extra_inputs!r}")
         if self.max_footprint is not None and self.max_footprint > max(self.pallet_length, self.pallet_width):
             raise ValueError(f"MaskModelConfig.max_footprint must be in 1..{max(self.pallet_length, self.pallet_width)} "
                              f"(the pallet's longer side), got {self.max_footprint}")
@@ -124,8 +134,14 @@ class MaskModelConfig:
 
     @property
     def uses_masses(self) -> bool:
-        """Whether the network reads the boxes' masses: every call then needs `MassInputs`."""
-        return any(name in MASS_INPUTS for name in self.extra_inputs)
+        """Whether the network reads the placed boxes (their masses or support): every call then needs
+        `MassInputs`."""
+        return any(name in MASS_INPUTS or name in STATE_INPUTS for name in self.extra_inputs)
+
+    @property
+    def uses_slack(self) -> bool:
+        """Whether the network reads the top boxes' support slack: its `MassInputs` need `slack`."""
+        return "top_slack" in self.extra_inputs
 
     def geometry_config(self) -> EnvConfig:
         """An EnvConfig with this grid, H and footprint bound: all `geometry.placement_features` reads."""
@@ -245,14 +261,21 @@ class MaskModel:
             extra.update({name: geometric[..., i] for i, name in enumerate(config.geometry_inputs)})
         if config.uses_masses:
             if masses is None:
-                raise ValueError(f"this mask model's extra_inputs {config.extra_inputs} read the boxes' masses: "
-                                 "pass masses=MassInputs(box (B,) kg, top (B, L, W) kg)")
+                raise ValueError(f"this mask model's extra_inputs {config.extra_inputs} read the placed boxes: "
+                                 "pass masses=MassInputs(box (B,) kg, top (B, L, W) kg[, slack (B, L, W) in])")
             if masses.box.shape != heightmaps.shape[:1] or masses.top.shape != heightmaps.shape:
                 raise ValueError(f"masses must be MassInputs(box {heightmaps.shape[:1]}, top {tuple(heightmaps.shape)}), "
                                  f"got box {tuple(masses.box.shape)}, top {tuple(masses.top.shape)}")
             extra["box_mass"] = jnp.broadcast_to(jnp.asarray(masses.box, jnp.float32)[:, None, None] / MASS_SCALE,
                                                  height.shape)
             extra["top_mass"] = jnp.pad(jnp.asarray(masses.top, jnp.float32) / MASS_SCALE, pad)
+        if config.uses_slack:
+            if masses.slack is None or masses.slack.shape != heightmaps.shape:
+                got = None if masses.slack is None else tuple(masses.slack.shape)
+                raise ValueError(f"this mask model reads top_slack: masses.slack must be {tuple(heightmaps.shape)} "
+                                 f"inches (sample_masses(..., slack=True)), got {got}")
+            slack = jnp.clip(jnp.asarray(masses.slack, jnp.float32), -SLACK_SCALE, SLACK_SCALE) / SLACK_SCALE
+            extra["top_slack"] = jnp.pad(slack, pad)
         planes.extend(extra[name][..., None] for name in config.extra_inputs)
         return jnp.concatenate(planes, axis=-1)
 
@@ -291,8 +314,9 @@ class MaskModel:
         masses: `buffer_masses(state)`, MassInputs(box (N,), top (L, W)), when the config names MASS_INPUTS."""
         oriented = geometry.all_orientations(observation.buffer_dims).reshape(-1, 3)  # (N*6, 3)
         heightmaps = jnp.broadcast_to(observation.heightmap, (oriented.shape[0], *observation.heightmap.shape))
-        if masses is not None:  # each slot's mass for its 6 orientations; one top-mass map for all
-            masses = MassInputs(jnp.repeat(masses.box, 6), jnp.broadcast_to(masses.top, heightmaps.shape))
+        if masses is not None:  # each slot's mass for its 6 orientations; one top-mass (and slack) map for all
+            slack = None if masses.slack is None else jnp.broadcast_to(masses.slack, heightmaps.shape)
+            masses = MassInputs(jnp.repeat(masses.box, 6), jnp.broadcast_to(masses.top, heightmaps.shape), slack)
         return self.predict(params, heightmaps, oriented, masses).reshape(observation.geometric_mask.shape)
 
     def buffer_mask(self, params, observation: Observation, threshold: float | jax.Array = 0.5,
@@ -303,20 +327,35 @@ class MaskModel:
 
 
 class MassInputs(NamedTuple):
-    """The boxes' masses a network with MASS_INPUTS reads, for B (heightmap, box) pairs."""
+    """What a network with MASS_INPUTS or STATE_INPUTS reads of the placed boxes, for B (heightmap,
+    box) pairs: the boxes' masses and, for `top_slack`, the top boxes' support slack."""
 
     box: jax.Array  # (B,) float32 kg, the box being placed
     top: jax.Array  # (B, L, W) float32 kg, the placed box topping each cell (`geometry.top_masses`), 0 on the floor
+    slack: jax.Array | None = None  # (B, L, W) float32 in, `geometry.top_slacks` (SLACK_SCALE on the floor)
+
+    def mirrored(self, flip: np.ndarray) -> "MassInputs":
+        """Host arrays under `mirror_samples`' symmetries flip (B, 3): the grid planes move, the masses stay."""
+        return MassInputs(self.box, mirror_grid(self.top, flip),
+                          None if self.slack is None else mirror_grid(self.slack, flip))
+
+    def rows(self, index) -> "MassInputs":
+        """The rows `index` (host or device arrays)."""
+        return MassInputs(self.box[index], self.top[index], None if self.slack is None else self.slack[index])
 
 
-def buffer_masses(state: EnvState) -> MassInputs:
-    """MassInputs(box (N,), top (L, W)) of one environment state's buffer, for `buffer_probability`
-    (jit- and vmap-able: the robot knows the mass of each box it holds and has placed); 0 kg for an
-    empty slot, which the geometric mask rules out anyway."""
+def buffer_masses(state: EnvState, slack: bool = False) -> MassInputs:
+    """MassInputs(box (N,), top (L, W)[, slack (L, W)]) of one environment state's buffer, for
+    `buffer_probability` (jit- and vmap-able: the robot knows the mass of each box it holds and has
+    placed, and where it placed them); 0 kg for an empty slot, which the geometric mask rules out anyway.
+    slack: also the top boxes' support slack, for a network that reads `top_slack`."""
     length, width = state.heightmap.shape
     top = geometry.top_masses(state.placed_corner, state.placed_dims, state.placed_masses, state.num_placed,
                               length, width)
-    return MassInputs(jnp.where(state.buffer_valid, state.queue_masses[state.buffer_index], 0.0), top)  # 0: empty slot
+    slacks = geometry.top_slacks(state.placed_corner, state.placed_dims, state.num_placed, length, width,
+                                 SLACK_SCALE) if slack else None
+    box = jnp.where(state.buffer_valid, state.queue_masses[state.buffer_index], 0.0)  # 0: empty slot
+    return MassInputs(box, top, slacks)
 
 
 MASS_FIELDS = ("box_mass", "placed_corner", "placed_dims", "placed_masses", "num_placed")
@@ -334,20 +373,31 @@ def _compiled_top_masses(length: int, width: int):
     return jax.jit(jax.vmap(functools.partial(geometry.top_masses, length=length, width=width)))
 
 
-def sample_masses(data, indices: np.ndarray | None = None, chunk: int = 512) -> MassInputs:
+@functools.lru_cache(maxsize=8)
+def _compiled_top_slacks(length: int, width: int):
+    return jax.jit(jax.vmap(functools.partial(geometry.top_slacks, length=length, width=width, floor=SLACK_SCALE)))
+
+
+def sample_masses(data, indices: np.ndarray | None = None, chunk: int = 512, slack: bool = False) -> MassInputs:
     """MassInputs of rows `indices` (all if None) of any object with box_mass (M,), placed_corner,
     placed_dims (M, B, 3), placed_masses (M, B) and num_placed (M,) (e.g. dataset.Samples), host
-    arrays; `chunk` rows at a time (the cover test holds B x L x W per row)."""
+    arrays; `chunk` rows at a time (the cover test holds B x L x W per row). slack: also the top
+    boxes' support slack (`geometry.top_slacks`), for a network that reads `top_slack`."""
     check_mass_fields(data)
     rows = np.arange(len(data.box_mass)) if indices is None else np.asarray(indices)
-    length, width = np.asarray(data.heightmap).shape[1:]
-    top_masses = _compiled_top_masses(int(length), int(width))
-    fields = [(np.asarray(getattr(data, name)), dtype) for name, dtype in (
-        ("placed_corner", jnp.int32), ("placed_dims", jnp.int32), ("placed_masses", jnp.float32), ("num_placed", jnp.int32))]
-    tops = [np.asarray(top_masses(*(jnp.asarray(field[rows[begin : begin + chunk]], dtype) for field, dtype in fields)))
-            for begin in range(0, len(rows), chunk)]
-    top = np.concatenate(tops) if tops else np.zeros((0, length, width), np.float32)
-    return MassInputs(np.asarray(data.box_mass, np.float32)[rows], top)
+    length, width = (int(n) for n in np.asarray(data.heightmap).shape[1:])
+    corner, dims, masses, placed = (np.asarray(getattr(data, name)) for name in (
+        "placed_corner", "placed_dims", "placed_masses", "num_placed"))
+
+    def chunks(function, *fields):
+        parts = [np.asarray(function(*(jnp.asarray(field[rows[begin : begin + chunk]]) for field in fields)))
+                 for begin in range(0, len(rows), chunk)]
+        return np.concatenate(parts) if parts else np.zeros((0, length, width), np.float32)
+
+    corner, dims, placed = corner.astype(np.int32), dims.astype(np.int32), placed.astype(np.int32)
+    top = chunks(_compiled_top_masses(length, width), corner, dims, masses.astype(np.float32), placed)
+    slacks = chunks(_compiled_top_slacks(length, width), corner, dims, placed) if slack else None
+    return MassInputs(np.asarray(data.box_mass, np.float32)[rows], top, slacks)
 
 
 @functools.lru_cache(maxsize=8)
@@ -523,13 +573,14 @@ class Batch(NamedTuple):
 
 
 def make_batch(data, indices: np.ndarray, valid: np.ndarray | None = None,
-               symmetries: np.random.Generator | None = None, masses: bool = False) -> Batch:
+               symmetries: np.random.Generator | None = None, masses: bool = False, slack: bool = False) -> Batch:
     """Gather rows of any object with heightmap, box_dims, probability, geometric (e.g. dataset.Samples);
     with `symmetries`, each row under a random symmetry of the pallet (`mirror_samples`); with `masses`,
-    the rows' MassInputs too (`sample_masses`: the object needs the placed boxes and masses)."""
+    the rows' MassInputs too (`sample_masses`: the object needs the placed boxes and masses), with
+    their top boxes' support slack if `slack`."""
     heightmap, box_dims, probability, geometric = (
         np.asarray(getattr(data, name))[indices] for name in ("heightmap", "box_dims", "probability", "geometric"))
-    mass = sample_masses(data, indices) if masses else None
+    mass = sample_masses(data, indices, slack=slack) if masses else None
     if valid is not None:
         geometric = geometric & valid[:, None, None]
     if symmetries is not None:
@@ -537,13 +588,13 @@ def make_batch(data, indices: np.ndarray, valid: np.ndarray | None = None,
         flip[:, 2] &= heightmap.shape[1] == heightmap.shape[2]  # a transpose needs a square pallet
         heightmap, box_dims, probability, geometric = mirror_samples(heightmap, box_dims, probability, geometric, flip)
         if mass is not None:
-            mass = MassInputs(mass.box, mirror_grid(mass.top, flip))
+            mass = mass.mirrored(flip)
     return Batch(
         jnp.asarray(heightmap, jnp.int32),
         jnp.asarray(box_dims, jnp.int32),
         jnp.asarray(probability, jnp.float32),
         jnp.asarray(geometric),
-        None if mass is None else MassInputs(jnp.asarray(mass.box), jnp.asarray(mass.top)),
+        None if mass is None else jax.tree.map(jnp.asarray, mass),
     )
 
 
@@ -638,7 +689,7 @@ def symmetric_probability(predict, heightmaps: np.ndarray, boxes: np.ndarray, ge
         flip = np.broadcast_to(flip, (len(heightmaps), 3))
         zeros = np.zeros(heightmaps.shape, np.float32)
         moved_h, moved_d, _, _ = mirror_samples(heightmaps, boxes, zeros, geometric, flip)
-        moved = () if masses is None else (MassInputs(masses.box, mirror_grid(masses.top, flip)),)
+        moved = () if masses is None else (masses.mirrored(flip),)
         total += unmirror_planes(np.asarray(predict(moved_h, moved_d, *moved), np.float32), boxes, flip)
     return (total / len(flips)).astype(np.float32)
 
@@ -707,7 +758,7 @@ def evaluate(model: MaskModel, params, data, batch_size: int = 256) -> dict:
         indices = np.arange(begin, begin + batch_size)
         valid = indices < count
         counts = eval_step(params, make_batch(data, np.minimum(indices, count - 1), valid,
-                                              masses=model.config.uses_masses))
+                                              masses=model.config.uses_masses, slack=model.config.uses_slack))
         total = counts if total is None else add_counts(total, counts)
     if total is None:
         total = metric_counts(jnp.zeros((0,)), jnp.zeros((0,)), jnp.zeros((0,), bool))  # every count 0
@@ -852,7 +903,7 @@ def train(
         bar = tqdm(order, desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch", disable=not progress, leave=False)
         for indices in bar:
             batch = make_batch(train_data, indices, symmetries=symmetries if config.augment else None,
-                               masses=model.config.uses_masses)
+                               masses=model.config.uses_masses, slack=model.config.uses_slack)
             params, opt_state, loss = train_step(params, opt_state, batch)
             losses.append(loss)
             step += 1

@@ -352,3 +352,42 @@ def test_top_masses_name_the_box_each_cell_shows():
     everything = np.asarray(geometry.top_masses(corner, dims, masses, jnp.int32(4), 5, 3))
     np.testing.assert_array_equal(everything, np.full((5, 3), 7.0))
     np.testing.assert_array_equal(np.asarray(geometry.top_masses(corner, dims, masses, jnp.int32(0), 5, 3)), 0.0)
+
+
+def test_placed_and_top_slacks_on_a_hand_built_stack():
+    # On a 6 x 3 grid: boxes 0 and 1 (2 x 2 x 3) on the floor at x 0..1 and 2..3; box 2 (2 x 1 x 2)
+    # bridging them on row y = 0; box 3 (3 x 1 x 1) on row y = 1 with only its first cell, x = 3, on
+    # box 1 (x 4..5 over the floor); box 4 covers everything but is not placed (num_placed = 4).
+    corner = jnp.array([[0, 0, 0], [2, 0, 0], [1, 0, 3], [3, 1, 3], [0, 0, 0]])
+    dims = jnp.array([[2, 2, 3], [2, 2, 3], [2, 1, 2], [3, 1, 1], [6, 3, 9]])
+    slacks = np.asarray(geometry.placed_slacks(corner, dims, jnp.int32(4), 6, 3))
+    # box 0: centre (1, 1) in the square [0, 2]^2, 1 in from each side; box 2: centre (2, 0.5) in
+    # [1, 3] x [0, 1], 0.5 from the y sides; box 3: centre x 4.5 past its support's edge at x 4.
+    np.testing.assert_allclose(slacks[:4], [1.0, 1.0, 0.5, -0.5], atol=1e-6)
+    assert np.isinf(slacks[4])
+    top = np.asarray(geometry.top_slacks(corner, dims, jnp.int32(4), 6, 3, floor=4.0))
+    np.testing.assert_allclose(top, [[1.0, 1.0, 4.0], [0.5, 1.0, 4.0], [0.5, 1.0, 4.0],
+                                     [1.0, -0.5, 4.0], [4.0, -0.5, 4.0], [4.0, -0.5, 4.0]], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(geometry.top_slacks(corner, dims, jnp.int32(0), 6, 3, floor=4.0)), 4.0)
+
+
+def test_placed_slacks_are_the_com_slack_each_box_was_placed_with():
+    # Random boxes dropped at random corners onto a 10 x 10 pallet, each resting at the max height
+    # under its footprint: a box's slack is placement_features' com_slack at its corner on the
+    # heightmap of the boxes before it.
+    config = EnvConfig(pallet_length=10, pallet_width=10, height_limit=60, box_counts=(1,), box_sizes=((5, 5, 5),))
+    rng = np.random.default_rng(0)
+    heightmap = np.zeros((10, 10), np.int32)
+    corners, sizes, expected = [], [], []
+    for _ in range(12):
+        dims = rng.integers(1, 6, 3)
+        x, y = rng.integers(0, 11 - dims[0]), rng.integers(0, 11 - dims[1])
+        features = geometry.placement_features(jnp.asarray(heightmap), jnp.asarray(dims, jnp.int32), config)
+        z = int(features.resting_height[x, y])
+        expected.append(float(features.com_slack[x, y]))
+        corners.append((x, y, z))
+        sizes.append(dims)
+        heightmap[x : x + dims[0], y : y + dims[1]] = z + dims[2]
+    slacks = geometry.placed_slacks(jnp.asarray(corners), jnp.asarray(np.array(sizes)), jnp.int32(12), 10, 10)
+    np.testing.assert_allclose(np.asarray(slacks), expected, atol=1e-5)
+    assert min(expected) < 0 < max(expected)  # the draw holds boxes both inside and past their hull

@@ -254,7 +254,7 @@ def test_mass_input_planes_and_their_refusals():
     assert np.all(planes[0, :, 5, 4] == 0.0)  # padding
     np.testing.assert_allclose(planes[0, 0, 0, 5], 0.5)  # half the base on the tower, as without masses
     np.testing.assert_allclose(planes[0, ..., 6], 2.5 / mask_model.MASS_SCALE)  # broadcast, padding too
-    with pytest.raises(ValueError, match="read the boxes' masses: pass masses=MassInputs"):
+    with pytest.raises(ValueError, match="read the placed boxes: pass masses=MassInputs"):
         model.inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 1]]))
     with pytest.raises(ValueError, match=r"masses must be MassInputs\(box \(1,\), top \(1, 6, 5\)\)"):
         model.inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 1]]), mask_model.MassInputs(jnp.array([2.5]), top[:, :5]))
@@ -288,6 +288,41 @@ def test_buffer_masses_come_from_the_state_and_the_buffer_mask_traces_once():
     assert not np.array_equal(first, heavier)  # the masses reach the network
     empty = mask_model.buffer_masses(state.replace(buffer_valid=state.buffer_valid.at[0].set(False)))
     assert float(empty.box[0]) == 0.0 and float(masses.box[0]) > 0.0  # an empty slot holds no mass
+
+
+def test_top_slack_plane_comes_from_the_placed_boxes_and_is_refused_without_them():
+    env = Palletization(SCENE_CONFIG)
+    state, timestep = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    state, timestep = jax.jit(env.step)(state, jnp.int32(0))  # slot 0, orientation 0, corner (0, 0)
+    config = dataclasses.replace(TINY_MODEL, extra_inputs=("top_slack",))
+    assert config.uses_masses and config.uses_slack and not config.geometry_inputs
+    masses = mask_model.buffer_masses(state, slack=True)
+    placed = np.asarray(state.placed_dims[0])
+    # one box on the floor: its centre is min(l, w) / 2 inside its footprint; the floor reads SLACK_SCALE
+    expected = np.full((8, 8), mask_model.SLACK_SCALE, np.float32)
+    expected[: placed[0], : placed[1]] = min(placed[0], placed[1]) / 2
+    np.testing.assert_allclose(masses.slack, expected, atol=1e-6)
+    assert mask_model.buffer_masses(state).slack is None  # computed only when asked for
+    model = MaskModel(config)
+    heightmaps = jnp.asarray(state.heightmap)[None]
+    box = jnp.array([[2, 2, 1]])
+    one = mask_model.MassInputs(masses.box[:1], masses.top[None], masses.slack[None])
+    planes = np.asarray(model.inputs(heightmaps, box, one))
+    np.testing.assert_allclose(planes[0, :8, :8, 4], np.clip(expected, -4, 4) / mask_model.SLACK_SCALE, atol=1e-6)
+    with pytest.raises(ValueError, match=r"reads top_slack: masses.slack must be \(1, 8, 8\) inches.*got None"):
+        model.inputs(heightmaps, box, one._replace(slack=None))
+    # The dataset path gives the same plane as the state's.
+    samples = mask_model.sample_masses(
+        argparse.Namespace(heightmap=heightmaps, box_mass=np.array([1.0]), placed_corner=state.placed_corner[None],
+                           placed_dims=state.placed_dims[None], placed_masses=state.placed_masses[None],
+                           num_placed=state.num_placed[None]), slack=True)
+    np.testing.assert_allclose(samples.slack[0], expected, atol=1e-6)
+    params = model.init(jax.random.PRNGKey(0))
+    buffer_probability = jax.jit(chex.assert_max_traces(model.buffer_probability, n=1))
+    first = buffer_probability(params, timestep.observation, masses)
+    assert first.shape == timestep.observation.geometric_mask.shape
+    assert not np.array_equal(first, buffer_probability(params, timestep.observation,
+                                                        masses._replace(slack=masses.slack - 3.0)))
 
 
 def test_a_mass_aware_network_learns_what_a_mass_blind_one_cannot(tmp_path):
@@ -331,6 +366,10 @@ def test_symmetric_average_moves_the_top_masses_with_the_heightmap():
     masses = mask_model.MassInputs(np.array([1.0, 2.0], np.float32), rng.random((2, 8, 8)).astype(np.float32))
     averaged = mask_model.symmetric_probability(lambda h, d, m: m.top, heightmaps, boxes, geometric, masses)
     np.testing.assert_allclose(averaged, masses.top, rtol=1e-6)
+    # the top boxes' support slack moves with them
+    masses = masses._replace(slack=rng.random((2, 8, 8)).astype(np.float32))
+    averaged = mask_model.symmetric_probability(lambda h, d, m: m.slack, heightmaps, boxes, geometric, masses)
+    np.testing.assert_allclose(averaged, masses.slack, rtol=1e-6)
     blurred = mask_model.symmetric_probability(lambda h, d, m: masses.top, heightmaps, boxes, geometric, masses)
     assert not np.allclose(blurred, masses.top)
 
@@ -633,6 +672,10 @@ def test_train_mask_offers_the_rules_and_defaults_of_train_config():
     actions = {action.dest: action for action in commands.choices["train-mask"]._actions}
     for dest, choices in (("select_on", mask_model.SELECT_ON), ("lr_schedule", mask_model.LR_SCHEDULES)):
         assert tuple(actions[dest].choices) == choices and actions[dest].default == getattr(TrainConfig, dest)
+    # its help names every extra input plane, under the dict that holds it
+    for table in ("EXTRA_INPUTS", "MASS_INPUTS", "STATE_INPUTS"):
+        names = ", ".join(getattr(mask_model, table))
+        assert f"{table} ({names})" in actions["extra_inputs"].help, (table, names)
 
 
 def test_without_validation_data_the_best_epoch_goes_by_training_loss_even_above_one():
