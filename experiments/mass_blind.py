@@ -66,6 +66,17 @@ def folder_configs(store: dataset.Dataset, draws: int):
     return configs.pop()
 
 
+def checked_store(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dataset.Dataset:
+    """The dataset of --data, once it and the --engine flags are checked (parser.error otherwise)."""
+    if not os.path.exists(os.path.join(args.data, dataset.INDEX_NAME)):
+        parser.error(f"--data {args.data}: not a dataset (no {dataset.INDEX_NAME})")
+    try:
+        cli._check_engine(args)
+    except ValueError as error:
+        parser.error(str(error))
+    return dataset.Dataset(args.data)
+
+
 def load_runs(runs: list[str], samples: dataset.Samples, height_limit: int) -> dict[str, tuple]:
     """{name: (model, params)} of each run, checked against the samples before any physics."""
     loaded = {}
@@ -137,14 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         EnvParams(box_mass_min=low, box_mass_max=high).validate()
     except ValueError as error:
         parser.error(f"--mass-range: {error}")
-    if not os.path.exists(os.path.join(args.data, dataset.INDEX_NAME)):
-        parser.error(f"--data {args.data}: not a dataset (no {dataset.INDEX_NAME})")
-    try:
-        cli._check_engine(args)
-    except ValueError as error:
-        parser.error(str(error))
-
-    store = dataset.Dataset(args.data)
+    store = checked_store(parser, args)
     env_config, physics_config = folder_configs(store, args.draws)
     samples = store.load()
     runs = load_runs(args.run, samples, env_config.height_limit)

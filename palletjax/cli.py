@@ -445,7 +445,8 @@ def build_parser() -> argparse.ArgumentParser:
     # Physics settings default to PhysicsConfig's (read there, so the two cannot drift apart).
     collect_parser.add_argument("--max-free", type=int, default=None, help="boxes simulated free (physics)")
     collect_parser.add_argument("--max-static", type=int, default=None, help="static neighbour boxes (physics)")
-    collect_parser.add_argument("--settle-time", type=float, default=None, help="seconds of settling (physics)")
+    collect_parser.add_argument("--settle-time", type=float, default=None,
+                                help="seconds of settling (physics; default PhysicsConfig's 1.0)")
     collect_parser.add_argument("--contacts-per-free-body", type=int, default=None,
                                 help="MJX contacts kept per free box, the deepest first (0: all; physics)")
     collect_parser.add_argument("--carriers-only", action="store_true",

@@ -632,6 +632,27 @@ def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
     assert report["table"]["dbl"] == report["table"]["all"]  # one source
     assert 0.0 <= report["table"]["all"]["mass_blind"]["mean_abs_dp"] <= 1.0
 
+    # What the settle time does (experiments/settle_time.py) on these states, labelled at 0.2 s: refused
+    # before any physics without the data's own time; the three strata split the simulated cells, and
+    # the reference time, on its own draws, agrees with itself.
+    settle = load_experiment("settle_time")
+    common = ["--data", str(tmp_path / "data"), "--out", str(tmp_path / "st.json"), "--cells", "2", "--draws", "2",
+              "--engine", "c", "--workers", "1"]
+    with pytest.raises(SystemExit):
+        settle.main([*common, "--settle-times", "0.5", "1.0"])
+    assert "must hold the dataset's own settle time, 0.2 s" in capsys.readouterr().err
+    assert not (tmp_path / "st.json").exists()
+    assert settle.main([*common, "--settle-times", "0.2", "0.4"]) == 0
+    report = json.load(open(tmp_path / "st.json"))
+    assert report["reference_settle_time"] == 0.2 and report["settle_times"] == [0.2, 0.4]
+    assert sum(report["stratum_share"].values()) == pytest.approx(1.0)
+    assert report["simulated_cells"] == int((samples.simulated & samples.geometric).sum())
+    for stratum in settle.STRATA:
+        if stratum in report["table"]:
+            rows = report["table"][stratum]
+            assert rows["0.2"]["agreement"] == 1.0 and rows["0.2"]["mean_abs_dp"] == 0.0
+            assert rows["0.4"]["cells"] == rows["0.2"]["cells"] <= 2
+
 
 @pytest.mark.timeout(600)
 def test_collect_command_labels_with_c_mujoco(tmp_path, capsys):
