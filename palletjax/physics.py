@@ -107,11 +107,14 @@ class PhysicsConfig:
     # `rest_after` on, every free box slower than `rest_speed` and `rest_spin` (stable). Finished rollouts
     # free their batch slots for waiting ones. Off, every rollout runs the whole `settle_time` (the C
     # reference always does). The physics judge of the environment always settles the whole time.
+    # With the 1.0 s settle time the rule of 0.5 s days (0.05 in/s from 0.2 s) called 2 of 384 CPU
+    # rollouts stable that fell later (slow tippers on an edge); this one changed none, for 3.5x fewer
+    # steps than whole length (experiments/results/early_exit_settle1_cpu.json).
     early_exit: bool = True
     check_every: float = 0.1  # s between checks, rounded to whole steps (the last segment may be shorter)
-    rest_after: float = 0.2  # s, rounded up to whole steps; a rest verdict before this is not trusted (a box
+    rest_after: float = 0.3  # s, rounded up to whole steps; a rest verdict before this is not trusted (a box
     # on a knife edge starts slowly)
-    rest_speed: float = 0.05  # in/s, every free box's centre
+    rest_speed: float = 0.02  # in/s, every free box's centre
     rest_spin: float = 1.0  # deg/s, every free box's angular speed
 
     def __post_init__(self) -> None:

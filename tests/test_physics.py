@@ -59,6 +59,9 @@ CONFIG = PhysicsConfig(
     max_free=3, max_static=2, settle_time=0.4, num_draws=2, skip_floor=False, skip_solid=False,
     skip_toppling=False, max_rollouts_per_call=64,
     free_tiers=(),  # one scene size: one compile per labeller (the tiers have a test of their own)
+    # the early exit's rest rule of the 0.5 s default: at 0.4 s of settling (four checks) a rest
+    # verdict from 0.2 s leaves two checks before the end, which the streaming tests need
+    rest_after=0.2, rest_speed=0.05,
 )
 SHORTCUTS = dataclasses.replace(CONFIG, skip_floor=True, skip_solid=True, skip_toppling=True)
 LONG_CONFIG = dataclasses.replace(CONFIG, settle_time=2 * CONFIG.settle_time)
@@ -356,7 +359,7 @@ def test_a_rollout_in_segments_ends_where_one_whole_rollout_does(tower):
 
 def test_segment_and_rest_steps_round_to_whole_steps():
     assert (PhysicsConfig(settle_time=0.25).num_steps, PhysicsConfig(settle_time=0.25).segment_steps) == (62, 25)
-    assert PhysicsConfig(timestep=0.005).rest_steps == 40  # 0.2 / 0.005 in float is 39.99...
+    assert PhysicsConfig(timestep=0.005, rest_after=0.2).rest_steps == 40  # 0.2 / 0.005 in float is 39.99...
     assert PhysicsConfig(early_exit=False).segment_steps == PhysicsConfig().num_steps
     assert PhysicsConfig(check_every=5.0).segment_steps == PhysicsConfig().num_steps
 
@@ -524,6 +527,27 @@ def test_doubling_the_settle_time_keeps_labels_off_the_knife_edge(tower, tower_l
     assert 0 < shorter[clear].mean() < 1
     mismatch = cells[clear & (longer.mean(axis=1) != shorter)]
     assert len(mismatch) == 0, f"settle {CONFIG.settle_time} s and {LONG_CONFIG.settle_time} s disagree at {mismatch.tolist()}"
+
+
+def test_a_box_balanced_on_an_edge_keeps_its_label_when_the_default_settle_time_doubles(tower):
+    # The brick's centre exactly over the tower's edge (corner (6, 4): x 6..15, the tower's top ends at
+    # x = 11, the brick's centre x = 11), pushed along x by the given offsets. It stays only when pushed
+    # well onto the tower: the contacts' give puts the edge it tips over about 0.01 in inside the
+    # tower's. Pushed 0.005 in onto the tower it still falls, slowly: past 5 deg between 0.5 s and
+    # 0.6 s. C MuJoCo, every box free, the physics defaults otherwise.
+    cell = (6, 4)
+    assert abs(support_distance(tower.heightmap, BRICK_DIMS, cell)) < 1e-9
+    pushes = np.array([[-0.05, -0.02, -0.005, 0.02, 0.05]], np.float32)  # in, along x (+ toward the overhang)
+    noise = Noise(pushes, np.zeros_like(pushes), np.zeros_like(pushes))
+    default = PhysicsConfig(num_draws=pushes.shape[1])
+    verdicts = {time_s: c_stable(tower, BRICK_DIMS, BRICK_MASS, [cell], noise,
+                                 dataclasses.replace(default, settle_time=time_s))[0]
+                for time_s in (0.5, default.settle_time, 2 * default.settle_time)}
+    np.testing.assert_array_equal(verdicts[default.settle_time], [True, True, False, False, False])
+    np.testing.assert_array_equal(verdicts[2 * default.settle_time], verdicts[default.settle_time])
+    # At the old default, 0.5 s, the slow one is still turning: labelled stable though it falls
+    # (README, "The settle time").
+    np.testing.assert_array_equal(verdicts[0.5], [True, True, True, False, False])
 
 
 def plan_one(state, dims, config=SHORTCUTS) -> physics.CellPlan:
