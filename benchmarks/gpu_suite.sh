@@ -4,17 +4,17 @@
 # what it measured). Results go to $OUT (the device tool's output folder) or benchmarks/results.
 # The parts run PhysicsConfig's defaults: since the settle time went from 0.5 s to 1.0 s (2026-12-20)
 # whole-length rollouts and the C pool take twice as long, so the parts that time them were cut
-# (early-exit 512 -> 256 cells a scene size, labeling 96 -> 64 pairs, agreement 16 -> 12 episodes a
-# planner) to keep inside a call; an estimate, not yet run at these sizes.
+# (early-exit 512 -> 256 cells a scene size, labeling and labeling-carriers-only 96 -> 64 pairs,
+# agreement 16 -> 12 episodes a planner) to keep inside a call; an estimate, not yet run at these sizes.
 #
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh early-exit    # issue 3: the early exit's rest rules
 #       against 4,096 whole rollouts (the 8-free scenes take most of it; JSON after each scene size)
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh labeling      # issue 3: throughput at 30 boxes placed,
-#       early exit and whole length, K = 1 and 8, end to end, the C pool (~8 min: the first streamed call
+#       early exit and whole length, K = 1 and 8, end to end, the C pool (~8 min at 0.5 s and 96 pairs: the first streamed call
 #       compiled for 152 s on an H200); labeling10 and labeling50 the same at 10 and 50 boxes;
 #       labeling-carriers-only: 30 boxes with PhysicsConfig.free_neighbours off, the default before (no C pool)
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh agreement     # issue 3: agreement, early exit and
-#       whole-length rollouts against the same C draws, ~6 min
+#       whole-length rollouts against the same C draws, ~6 min at 0.5 s and 16 episodes
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh mask-train    # issue 4: the mask's training data, ~9 min
 #       rounds of 25 states per policy until 400 s have passed, into OUT/mask_train.tar (a shard per
 #       round and policy: more files than a device call brings back)
@@ -46,7 +46,7 @@ for part in "$@"; do
       timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels "$level" --pairs 64 --chunks 32768 \
         --draws 1 8 --batches 2 --compare-whole-length --out "$out/labeling${level}_$card.json" 2>&1 | quiet | tail -10 ;;
     labeling-carriers-only)  # 30 boxes with free_neighbours off (the default before), early exit only, no C pool
-      timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 96 --chunks 32768 \
+      timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 32768 \
         --draws 1 8 --batches 2 --carriers-only --skip-reference \
         --out "$out/labeling30_carriers_only_$card.json" 2>&1 | quiet | tail -10 ;;
     agreement)

@@ -44,11 +44,12 @@ from palletjax.physics import recorded_configs  # noqa: E402
 from palletjax.types import EnvParams  # noqa: E402
 
 
-def folder_configs(store: dataset.Dataset, draws: int):
+def folder_configs(store: dataset.Dataset, draws: int, refuse_judged: bool = True):
     """The one (EnvConfig, PhysicsConfig at K = draws) every shard of `store` records; else SystemExit.
 
     Fresh masses are the right mass-blind target only where the visited states do not depend on the
-    masses: shards whose states a physics judge chose (meta 'stability' "physics") are refused."""
+    masses: shards whose states a physics judge chose (meta 'stability' "physics") are refused unless
+    `refuse_judged` is False (for an experiment that keeps the stored masses)."""
     if not store.shards:
         raise SystemExit(f"--data {store.path} holds no samples")
     try:
@@ -60,7 +61,7 @@ def folder_configs(store: dataset.Dataset, draws: int):
         raise SystemExit(f"--data {store.path}: its shards record {len(configs)} different env / physics configs; "
                          "give a folder collected with one")
     judged = [entry["file"] for entry in store.shards if entry.get("meta", {}).get("stability") == "physics"]
-    if judged:
+    if judged and refuse_judged:
         raise SystemExit(f"--data {store.path}: shard {judged[0]} visited states under the physics judge, which "
                          "depend on the masses; fresh masses would not be the mass-blind target there")
     return configs.pop()

@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     if samples is None:
         parser.error(f"--data {args.data} holds no samples")
     model, params, _ = mask_model.load_trained(args.run)
-    if not model.config.uses_masses:
+    if not any(name in mask_model.MASS_INPUTS for name in model.config.extra_inputs):
         parser.error(f"--run {args.run}: its network reads no masses (extra_inputs {list(model.config.extra_inputs)})")
 
     masses = mask_model.sample_masses(samples, slack=model.config.uses_slack)

@@ -11,7 +11,7 @@ measure how fast the box falls, not whether it does.
 On `--cells` simulated cells drawn at random from each of three strata of a dataset (the centre
 inside its support hull, exactly on its edge, outside it), this labels every cell again at each
 `--settle-times` with the same K noise draws (one key: the scenes are identical, only the time
-differs), and reports per stratum and settle time: the mean stability probability, the stable
+differs; every rollout whole-length, as the C reference runs), and reports per stratum and settle time: the mean stability probability, the stable
 fraction (P >= 0.5), the share on the knife edge and the histogram of stable counts, and against
 the dataset's own settle time the agreement of the hard labels, the cells that turn unstable or
 stable, mean |dP|, and the IoU of the stable class; per source policy too; and every cell's
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as error:
             parser.error(f"--settle-times: {error}")
     store = mass_blind.checked_store(parser, args)
-    env_config, physics_config = mass_blind.folder_configs(store, args.draws)
+    env_config, physics_config = mass_blind.folder_configs(store, args.draws, refuse_judged=False)  # masses kept
     reference_time = physics_config.settle_time
     if reference_time not in args.settle_times:
         parser.error(f"--settle-times must hold the dataset's own settle time, {reference_time} s, "
@@ -122,13 +122,17 @@ def main(argv: list[str] | None = None) -> int:
     probabilities, seconds = {}, {}
     for settle_time in sorted(args.settle_times):
         started = time.perf_counter()
-        labeller = cli._make_labeller(args, env_config, dataclasses.replace(physics_config, settle_time=settle_time))
+        # whole length (as the C reference always runs): a rest rule tuned for one settle time would
+        # stop slowly tipping boxes before a longer one let them fall
+        config = dataclasses.replace(physics_config, settle_time=settle_time, early_exit=False)
+        labeller = cli._make_labeller(args, env_config, config)
         try:
             probabilities[settle_time] = mass_blind.relabel_cells(labeller, key, states, samples, (sample, x, y))
         finally:
             labeller.close()  # C MuJoCo's worker processes; nothing for MJX
         seconds[settle_time] = time.perf_counter() - started
-        print(f"settle time {settle_time} s: {len(sample)} cells x {args.draws} draws in {seconds[settle_time]:.0f} s")
+        print(f"settle time {settle_time} s: {len(sample)} cells x {args.draws} draws in {seconds[settle_time]:.0f} s "
+              "(compiling the scenes included)")
 
     reference = probabilities[reference_time]
     sources = sorted(set(samples.source[sample].tolist()))
@@ -147,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
               "stored_mean_probability": stored, "table": table,
               "cells": {"stratum": stratum.tolist(), "sample": sample.tolist(), "x": x.tolist(), "y": y.tolist(),
                         "probability": {str(k): np.round(v, 6).tolist() for k, v in probabilities.items()}},
-              "physics": {"move_threshold": physics_config.move_threshold, "turn_threshold": physics_config.turn_threshold}}
+              "physics": dataclasses.asdict(physics_config),  # the dataset's; each run at its settle time, whole length
+              }
     atomic_write_json(args.out, report)
     print(f"{simulated} simulated cells; shares: " + ", ".join(f"{n} {report['stratum_share'][n]:.3f}" for n in STRATA))
     print(f"{'stratum':10s} {'settle s':>8s} {'cells':>6s} {'mean P':>7s} {'stable':>7s} {'agree':>7s} "

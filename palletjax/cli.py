@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 
@@ -223,6 +224,12 @@ def collect(args: argparse.Namespace) -> int:
     # Before any physics: the index and every shard's checksum, and that these samples fit --out.
     stored = store.hashes()
     store.check_fits([config.pallet_length, config.pallet_width], config.num_boxes, config.height_limit)
+    current = json.loads(json.dumps(dataclasses.asdict(physics_config)))  # as a shard's meta stores it
+    differing = sorted({name for entry in store.shards for name, value in entry.get("meta", {}).get("physics", {}).items()
+                        if name != "num_draws" and name in current and current[name] != value})
+    if differing:  # allowed (each shard records its own physics), but said: a resumed collection may mix settings
+        print(f"note: {args.out} holds shards labelled with other physics settings ({', '.join(differing)}); "
+              "these samples are labelled with today's, and each shard records its own", file=sys.stderr)
     labeller, device = _make_labeller(args, config, physics_config), _engine_device(args)
     meta = {"policy": args.policy, "mask": args.mask, "stability": args.stability, "seed": args.seed,
             "iteration": args.iteration, "states": args.states, "orientations": list(orientations),
@@ -446,7 +453,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect_parser.add_argument("--max-free", type=int, default=None, help="boxes simulated free (physics)")
     collect_parser.add_argument("--max-static", type=int, default=None, help="static neighbour boxes (physics)")
     collect_parser.add_argument("--settle-time", type=float, default=None,
-                                help="seconds of settling (physics; default PhysicsConfig's 1.0)")
+                                help="seconds of settling (physics; default: PhysicsConfig.settle_time)")
     collect_parser.add_argument("--contacts-per-free-body", type=int, default=None,
                                 help="MJX contacts kept per free box, the deepest first (0: all; physics)")
     collect_parser.add_argument("--carriers-only", action="store_true",

@@ -240,7 +240,8 @@ class MaskModel:
     def inputs(self, heightmaps: jax.Array, boxes: jax.Array, masses: MassInputs | None = None) -> jax.Array:
         """(B, L, W) int heights, (B, 3) oriented dims -> (B, L', W', C) float32 normalised planes.
 
-        masses: the boxes' masses, required when the config names MASS_INPUTS (ignored otherwise).
+        masses: the placed boxes' masses (and support slack), required when the config names MASS_INPUTS or
+          STATE_INPUTS (ignored otherwise).
         Shapes are checked (when traced too): another grid would be cropped or padded silently.
         """
         config = self.config
@@ -301,7 +302,7 @@ class MaskModel:
 
     def logits(self, params, heightmaps: jax.Array, boxes: jax.Array, masses: MassInputs | None = None) -> jax.Array:
         """(B, L, W) int32 heightmaps, (B, 3) int32 oriented boxes -> (B, L, W) float32 logits.
-        masses: required when the config names MASS_INPUTS."""
+        masses: required when the config names MASS_INPUTS or STATE_INPUTS."""
         out = self.network.apply(params, self.inputs(heightmaps, boxes, masses))
         return out[:, : self.config.pallet_length, : self.config.pallet_width]
 
@@ -311,7 +312,8 @@ class MaskModel:
 
     def buffer_probability(self, params, observation: Observation, masses: MassInputs | None = None) -> jax.Array:
         """(N, 6, L, W) float32 stability probability of every buffered box in every orientation.
-        masses: `buffer_masses(state)`, MassInputs(box (N,), top (L, W)), when the config names MASS_INPUTS."""
+        masses: `buffer_masses(state, slack=model.config.uses_slack)`, MassInputs(box (N,), top (L, W)[, slack
+        (L, W)]), when the config names MASS_INPUTS or STATE_INPUTS."""
         oriented = geometry.all_orientations(observation.buffer_dims).reshape(-1, 3)  # (N*6, 3)
         heightmaps = jnp.broadcast_to(observation.heightmap, (oriented.shape[0], *observation.heightmap.shape))
         if masses is not None:  # each slot's mass for its 6 orientations; one top-mass (and slack) map for all

@@ -51,7 +51,7 @@ class PhysicsConfig:
 
     timestep: float = 0.004  # s; 4 ms with 8 Newton iterations agreed with C MuJoCo off the knife edge
     # s of simulated settling before the verdict. A box whose centre lies exactly over an edge of its
-    # support (30 % of the simulated cells of the 446 held-out samples) tips slowly from the noise's
+    # support (30 % of the simulated cells of the 447 held-out samples) tips slowly from the noise's
     # small offsets: at 0.5 s (the default until 2026-12-20) 16 % of such cells were labelled stable
     # that fall by 1.0 s, while from 1.0 s to 2.0 s 99.6 % keep their label (README, "The settle time";
     # experiments/settle_time.py).

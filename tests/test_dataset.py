@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from palletjax import dataset, geometry, io as palletjax_io
+from palletjax import cli as cli_module, dataset, geometry, io as palletjax_io
 from palletjax.cli import main
 from palletjax.dataset import Dataset, DatasetError
 from palletjax.env import Palletization
@@ -642,7 +642,25 @@ def test_collect_command_labels_with_physics(tmp_path, capsys, monkeypatch):
         settle.main([*common, "--settle-times", "0.5", "1.0"])
     assert "must hold the dataset's own settle time, 0.2 s" in capsys.readouterr().err
     assert not (tmp_path / "st.json").exists()
-    assert settle.main([*common, "--settle-times", "0.2", "0.4"]) == 0
+    made, relabelled = [], []  # each labeller's settle time and rollout mode; each relabel's key and cells
+    make_labeller, relabel_cells = cli_module._make_labeller, settle.mass_blind.relabel_cells
+
+    def recording_labeller(args, env_config, physics_config):
+        made.append((physics_config.settle_time, physics_config.early_exit))
+        return make_labeller(args, env_config, physics_config)
+
+    def recording_relabel(labeller, key, states, samples, cells, masses=None):
+        relabelled.append((np.asarray(jax.random.key_data(key)), tuple(np.asarray(part) for part in cells)))
+        return relabel_cells(labeller, key, states, samples, cells, masses)
+
+    monkeypatch.setattr(cli_module, "_make_labeller", recording_labeller)
+    monkeypatch.setattr(settle.mass_blind, "relabel_cells", recording_relabel)
+    assert settle.main([*common, "--settle-times", "0.4", "0.2"]) == 0
+    assert made == [(0.2, False), (0.4, False)]  # each time, whole length
+    (key_a, cells_a), (key_b, cells_b) = relabelled
+    np.testing.assert_array_equal(key_a, key_b)  # the same draws
+    for a, b in zip(cells_a, cells_b):
+        np.testing.assert_array_equal(a, b)
     report = json.load(open(tmp_path / "st.json"))
     assert report["reference_settle_time"] == 0.2 and report["settle_times"] == [0.2, 0.4]
     assert sum(report["stratum_share"].values()) == pytest.approx(1.0)
@@ -670,6 +688,13 @@ def test_collect_command_labels_with_c_mujoco(tmp_path, capsys):
     assert len(samples) >= 1 and samples.simulated.any() and np.all(samples.num_draws == 2)
     assert set(np.unique(samples.probability[samples.simulated]).tolist()) <= {0.0, 0.5, 1.0}
     assert not np.any(samples.probability[~samples.geometric])
+    # Collecting into it again with other physics is allowed (each shard records its own), and said.
+    again = [{"0.2": "0.3", "4": "5"}.get(value, value) for value in argv]  # another settle time and seed
+    assert again.count("0.3") == 1 and again[again.index("--seed") + 1] == "5"
+    assert main(again) == 0
+    assert "holds shards labelled with other physics settings (settle_time)" in capsys.readouterr().err
+    settle_times = sorted(entry["meta"]["physics"]["settle_time"] for entry in Dataset(str(tmp_path / "data")).shards)
+    assert settle_times[0] == 0.2 and settle_times[-1] == 0.3
 
 
 class ConstantLabeller:

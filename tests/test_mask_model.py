@@ -716,6 +716,12 @@ def test_make_batch_with_symmetries_applies_mirror_samples():
     np.testing.assert_array_equal(top, np.where(np.asarray(batch.heightmap) > 0, 4.0, 0.0))
     np.testing.assert_array_equal(batch.masses.box, scenes.box_mass)
     np.testing.assert_array_equal(top, mask_model.mirror_grid(mask_model.sample_masses(boxed).top, flip))
+    assert batch.masses.slack is None
+    # The top boxes' support slack moves the same way (a block on the floor: 1.5 in over its top).
+    with_slack = mask_model.make_batch(boxed, indices, symmetries=np.random.default_rng(7), masses=True, slack=True)
+    slack = np.asarray(with_slack.masses.slack)
+    np.testing.assert_allclose(slack, np.where(np.asarray(batch.heightmap) > 0, 1.5, mask_model.SLACK_SCALE), atol=1e-6)
+    np.testing.assert_array_equal(slack, mask_model.mirror_grid(mask_model.sample_masses(boxed, slack=True).slack, flip))
     with pytest.raises(ValueError, match="a transpose needs a square pallet, got 8 x 7"):
         mask_model.mirror_grid(np.zeros((1, 8, 7)), np.array([[False, False, True]]))
 
@@ -737,7 +743,8 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert len(json.load(open(os.path.join(run, "metrics.json")))["history"]) == 2
     assert main(["train-mask", "--data", data, "--out", run, "--lr", "0"]) == 2
     assert main([*argv[:4], str(tmp_path / "other"), "--extra-inputs", "height"]) == 2
-    assert "extra_inputs must be distinct names from ['resting', 'slack', 'support', 'box_mass', 'top_mass']" in capsys.readouterr().err
+    assert ("extra_inputs must be distinct names from ['resting', 'slack', 'support', 'box_mass', 'top_mass', "
+            "'top_slack']") in capsys.readouterr().err
     extra_run = str(tmp_path / "run_extra")
     assert main([*argv[:4], extra_run, *argv[5:], "--extra-inputs", "support", "slack", "--augment",
                  "--lr-schedule", "cosine", "--select-on", "iou"]) == 0
@@ -778,6 +785,19 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     rows = reports[out]["errors_by_label_count"]["all"]  # so no bin holds an error of it
     assert all(row["errors"]["support"] == 0 for row in rows) and sum(row["cells"] for row in rows) == table[
         "denoised"]["support"]["cells"]
+
+    # Where the errors are (experiments/edge_errors.py): its four groups split the same cells and the
+    # same errors mask_iou.py counts, and its oracle is mask_iou's per-count rates summed.
+    edge_errors = load_experiment("edge_errors")
+    split = str(tmp_path / "edge.json")
+    assert edge_errors.main(["--data", data, "--run", run, "--oracle-from", out, "--out", split]) == 0
+    groups = json.load(open(split))["table"].values()
+    assert sum(group["cells"] for group in groups) == table["denoised"]["support"]["cells"]
+    for name, mask in (("run", "learned"), ("com", "com")):
+        assert sum(group["errors"][name] for group in groups) == sum(row["errors"][mask] for row in rows)
+    # K = 1 labels: mask_iou fits no spread, so neither reports an oracle
+    assert all(row["oracle_errors"] is None for row in rows) and all(g["oracle_errors"] is None for g in groups)
+    assert all(set(group["errors"]) == {"com", "run", "run_symmetric"} for group in groups)
 
     # Samples of another pallet height would be normalised wrongly: refused, naming both pallets.
     taller = str(tmp_path / "taller")

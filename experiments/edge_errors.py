@@ -1,0 +1,117 @@
+"""Where a learned mask's errors are: cells whose box centre lies exactly over an edge of its support.
+
+On the integer grid with integer box sides a box's centre often lies exactly over an edge of its
+support hull (`geometry.placement_features`' com_slack == 0), a balance the placement noise decides
+(`experiments/settle_time.py`). This splits the errors of each `--run`'s learned mask (plain, and
+averaged over the pallet's symmetries) and of the centre-of-mass rule against the denoised labels
+(P >= 0.5) by two facts about each feasible cell: on the knife edge or not (the label's stable count
+k of K with |k / K - 1/2| <= 1/8, as `mask_iou.py`) and centre on its hull's edge or not; beside the
+errors an oracle that knew every cell's probability is expected to make, from the per-count rates
+of a `mask_iou.py` report of the same samples (`--oracle-from`, its `errors_by_label_count`, under
+the label-noise fit). Samples whose input the `--exclude-seen` folders hold are dropped, as
+`mask_iou.py` drops them, so the totals match its report.
+
+    python experiments/edge_errors.py --data experiments/results/mask_h100b/eval_c --run runs/slack13 \\
+        --exclude-seen experiments/results/mask_h100b/train experiments/results/mask_h100b/train_c \\
+        --oracle-from experiments/results/mask_h100b/mask_iou_extra_mass_slack_aug_slack13_evalc_cpu.json \\
+        --out experiments/results/mask_h100b/edge_errors_slack13_evalc_cpu.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # mask_iou, settle_time, run as a script or by path
+
+import mask_iou  # noqa: E402
+import settle_time  # noqa: E402
+
+from palletjax import dataset, mask_model  # noqa: E402
+from palletjax.io import atomic_write_json  # noqa: E402
+from palletjax.types import EnvConfig  # noqa: E402
+
+KNIFE_EDGE = 0.125  # |k / K - 1/2| at most this: on the knife edge (as mask_iou.py)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", nargs="+", required=True, help="dataset folders of the held-out samples")
+    parser.add_argument("--run", nargs="+", required=True, help="`palletjax train-mask` output folders")
+    parser.add_argument("--exclude-seen", nargs="*", default=[], metavar="DATA",
+                        help="drop samples whose input (heightmap, box) these folders hold")
+    parser.add_argument("--oracle-from", required=True,
+                        help="a mask_iou.py JSON of the same samples: its per-count oracle error rates")
+    parser.add_argument("--out", required=True, help="JSON")
+    args = parser.parse_args(argv)
+    try:
+        samples, _ = dataset.load_folders(args.data)
+        seen, _ = dataset.load_folders(args.exclude_seen) if args.exclude_seen else (None, None)
+        report = json.load(open(args.oracle_from))
+    except (OSError, ValueError) as error:
+        parser.error(str(error))
+    if samples is None:
+        parser.error(f"--data {args.data} holds no samples")
+    dropped = 0
+    if seen is not None:
+        samples, dropped = dataset.without_inputs(samples, set(dataset.model_input_keys(seen)))
+    draws = sorted(set(samples.num_draws.tolist()))
+    counts = report["errors_by_label_count"]["all"]
+    if len(draws) != 1 or {row["draws"] for row in counts} != set(draws):
+        parser.error(f"--oracle-from: its counts are of K = {sorted({row['draws'] for row in counts})}, "
+                     f"the samples' K = {draws}")
+    rate = None  # no oracle where the report has none (mask_iou.py fits the spread only for K > 1)
+    if all(row["oracle_errors"] is not None for row in counts):
+        rate = np.zeros(draws[0] + 1)
+        for row in counts:
+            rate[row["stable"]] = row["oracle_errors"] / max(row["cells"], 1)
+    else:
+        print(f"note: --oracle-from {args.oracle_from} has no oracle errors (labels of K = {draws[0]}); "
+              "none are reported", file=sys.stderr)
+
+    length, width = samples.grid
+    env_config = EnvConfig(pallet_length=length, pallet_width=width, height_limit=int(report["height_limit"]),
+                           box_counts=(1,), box_sizes=((int(np.max(samples.box_dims[:, :2])), 1, 1),))
+    slack = settle_time.com_slack(samples, env_config)
+    cells = samples.geometric
+    truth = samples.probability >= 0.5
+    stable_count = np.rint(samples.probability * draws[0]).astype(int)
+    knife = np.abs(stable_count / draws[0] - 0.5) <= KNIFE_EDGE + 1e-9
+    edge = cells & (np.abs(slack) < settle_time.EDGE_TOLERANCE)
+    masks = {"com": mask_iou.analytic_masks(samples, env_config.height_limit)["com"]}
+    for run in args.run:
+        model, params, _ = mask_model.load_trained(run)
+        mask_iou.check_model_fits(model, samples, env_config.height_limit, f"--run {run}")
+        name = os.path.basename(os.path.normpath(run))
+        for symmetric in (False, True):
+            probability = mask_iou.learned_probability(model, params, samples, symmetric=symmetric)
+            masks[f"{name}{'_symmetric' if symmetric else ''}"] = probability >= 0.5
+    table = {}
+    for region, in_region in (("knife_edge", knife), ("elsewhere", ~knife)):
+        for part, in_part in (("centre_on_hull_edge", edge), ("the_rest", ~edge)):
+            chosen = cells & in_region & in_part
+            table[f"{region}/{part}"] = {
+                "cells": int(chosen.sum()),
+                "oracle_errors": None if rate is None else float(rate[stable_count[chosen]].sum()),
+                "errors": {name: int(((mask != truth) & chosen).sum()) for name, mask in masks.items()}}
+    out = {"data": [os.path.abspath(folder) for folder in args.data], "samples": len(samples),
+           "excluded_as_seen": dropped, "runs": [os.path.abspath(run) for run in args.run],
+           "oracle_from": os.path.abspath(args.oracle_from), "draws": draws[0], "feasible_cells": int(cells.sum()),
+           "simulated_cells": int((cells & samples.simulated).sum()),
+           "centre_on_hull_edge_cells": int(edge.sum()), "table": table}
+    atomic_write_json(args.out, out)
+    print(f"{len(samples)} samples, {int(cells.sum())} feasible cells, {int(edge.sum())} with the centre on the hull's edge")
+    for group, row in table.items():
+        errors = ", ".join(f"{name} {count}" for name, count in row["errors"].items())
+        oracle = "" if row["oracle_errors"] is None else f"oracle {row['oracle_errors']:8.1f}  "
+        print(f"{group:32s} cells {row['cells']:7d}  {oracle}{errors}")
+    print(f"written to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
