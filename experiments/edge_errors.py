@@ -33,10 +33,6 @@ import settle_time  # noqa: E402
 
 from palletjax import dataset, mask_model  # noqa: E402
 from palletjax.io import atomic_write_json  # noqa: E402
-from palletjax.types import EnvConfig  # noqa: E402
-
-KNIFE_EDGE = 0.125  # |k / K - 1/2| at most this: on the knife edge (as mask_iou.py)
-
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -73,19 +69,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"note: --oracle-from {args.oracle_from} has no oracle errors (labels of K = {draws[0]}); "
               "none are reported", file=sys.stderr)
 
-    length, width = samples.grid
-    env_config = EnvConfig(pallet_length=length, pallet_width=width, height_limit=int(report["height_limit"]),
-                           box_counts=(1,), box_sizes=((int(np.max(samples.box_dims[:, :2])), 1, 1),))
-    slack = settle_time.com_slack(samples, env_config)
+    height_limit = int(report["height_limit"])
+    planes = mask_iou.placement_planes(samples, height_limit)  # one geometry pass: the CoM mask and the slack
     cells = samples.geometric
     truth = samples.probability >= 0.5
     stable_count = np.rint(samples.probability * draws[0]).astype(int)
-    knife = np.abs(stable_count / draws[0] - 0.5) <= KNIFE_EDGE + 1e-9
-    edge = cells & (np.abs(slack) < settle_time.EDGE_TOLERANCE)
-    masks = {"com": mask_iou.analytic_masks(samples, env_config.height_limit)["com"]}
+    knife = np.abs(stable_count / draws[0] - 0.5) <= mask_iou.KNIFE_EDGE + 1e-9
+    edge = cells & (np.abs(planes["com_slack"]) < settle_time.EDGE_TOLERANCE)
+    masks = {"com": planes["com"]}
     for run in args.run:
         model, params, _ = mask_model.load_trained(run)
-        mask_iou.check_model_fits(model, samples, env_config.height_limit, f"--run {run}")
+        mask_iou.check_model_fits(model, samples, height_limit, f"--run {run}")
         name = os.path.basename(os.path.normpath(run))
         for symmetric in (False, True):
             probability = mask_iou.learned_probability(model, params, samples, symmetric=symmetric)

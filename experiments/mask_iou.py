@@ -53,8 +53,10 @@ SWEEP = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)  # its operating points, also scored
 KNIFE_EDGE = 0.125  # labels with |k / K - 0.5| <= this are the knife edge in the printed error summary
 
 
-def analytic_masks(samples: dataset.Samples, height_limit: int, batch_size: int = 512) -> dict[str, np.ndarray]:
-    """(M, L, W) bool support-rule and CoM masks of each sample's (heightmap, oriented box)."""
+def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: int = 512) -> dict[str, np.ndarray]:
+    """(M, L, W) planes of each sample's (heightmap, oriented box) from one `placement_features` pass:
+    the support-rule and CoM masks (bool) and the centre's distance inside its support hull
+    ("com_slack", float32 in; 0 exactly on its edge)."""
     length, width = samples.grid
     dims_bound = int(max(samples.box_dims.max(), 1))
     # Only the grid, H and the footprint bound K matter to the geometry functions.
@@ -63,16 +65,22 @@ def analytic_masks(samples: dataset.Samples, height_limit: int, batch_size: int 
 
     def one(heightmap, dims):
         features = geometry.placement_features(heightmap, dims, config)
-        return geometry.support_rule(features, dims), features.com_inside & features.geometric
+        return geometry.support_rule(features, dims), features.com_inside & features.geometric, features.com_slack
 
-    masks = jax.jit(jax.vmap(one))
-    support, com = [], []
+    planes = jax.jit(jax.vmap(one))
+    parts = {"support": [], "com": [], "com_slack": []}
     for begin in range(0, len(samples), batch_size):
         index = np.minimum(np.arange(begin, begin + batch_size), len(samples) - 1)
-        s, c = masks(jnp.asarray(samples.heightmap[index]), jnp.asarray(samples.box_dims[index]))
         keep = min(batch_size, len(samples) - begin)
-        support.append(np.asarray(s)[:keep]), com.append(np.asarray(c)[:keep])
-    return {"support": np.concatenate(support), "com": np.concatenate(com)}
+        for name, plane in zip(parts, planes(jnp.asarray(samples.heightmap[index]), jnp.asarray(samples.box_dims[index]))):
+            parts[name].append(np.asarray(plane)[:keep])
+    return {name: np.concatenate(chunks) for name, chunks in parts.items()}
+
+
+def analytic_masks(samples: dataset.Samples, height_limit: int, batch_size: int = 512) -> dict[str, np.ndarray]:
+    """(M, L, W) bool support-rule and CoM masks of each sample's (heightmap, oriented box)."""
+    planes = placement_planes(samples, height_limit, batch_size)
+    return {"support": planes["support"], "com": planes["com"]}
 
 
 def check_model_fits(model: mask_model.MaskModel, samples: dataset.Samples, height_limit: int, where: str) -> None:

@@ -30,7 +30,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # mass_blind, mask_iou, run as a script or by path
@@ -38,20 +37,12 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # mass_blind, ma
 import mass_blind  # noqa: E402
 import mask_iou  # noqa: E402
 
-from palletjax import cli, dataset, geometry  # noqa: E402
+from palletjax import cli, dataset  # noqa: E402
 from palletjax.io import atomic_write_json  # noqa: E402
 from palletjax.physics import PhysicsConfig  # noqa: E402
 
 EDGE_TOLERANCE = 1e-6  # in: |com_slack| below this is a centre exactly over the hull's edge
 STRATA = ("inside", "edge", "outside")
-
-
-def com_slack(samples: dataset.Samples, env_config) -> np.ndarray:
-    """(M, L, W) float32 in: the centre's distance inside its support hull for every corner cell."""
-    features = jax.jit(jax.vmap(lambda heightmap, dims: geometry.placement_features(heightmap, dims, env_config).com_slack))
-    return np.concatenate([np.asarray(features(jnp.asarray(samples.heightmap[begin : begin + 256], jnp.int32),
-                                               jnp.asarray(samples.box_dims[begin : begin + 256], jnp.int32)))
-                           for begin in range(0, len(samples), 256)])
 
 
 def strata(samples: dataset.Samples, slack: np.ndarray) -> dict[str, np.ndarray]:
@@ -77,7 +68,7 @@ def compare(probability: np.ndarray, reference: np.ndarray, draws: int) -> dict:
             "stable_fraction": float(np.mean(stable)), "agreement": float(np.mean(stable == truth)),
             "turned_unstable": int(np.sum(truth & ~stable)), "turned_stable": int(np.sum(~truth & stable)),
             "mean_abs_dp": float(np.mean(np.abs(probability - reference))), "iou": scored["iou"],
-            "knife_edge": float(np.mean(np.abs(counts / draws - 0.5) <= 0.125 + 1e-9)),
+            "knife_edge": float(np.mean(np.abs(counts / draws - 0.5) <= mask_iou.KNIFE_EDGE + 1e-9)),
             "stable_counts": np.bincount(counts, minlength=draws + 1).tolist()}
 
 
@@ -109,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--settle-times must hold the dataset's own settle time, {reference_time} s, "
                      f"the reference every other is compared with; got {list(args.settle_times)}")
     samples = store.load()
-    slack = com_slack(samples, env_config)
+    slack = mask_iou.placement_planes(samples, env_config.height_limit)["com_slack"]
     where = strata(samples, slack)
     simulated = int(np.sum(samples.simulated & samples.geometric))
     rng = np.random.default_rng(args.seed)
