@@ -287,7 +287,12 @@ def relabel(args: argparse.Namespace) -> int:
 
     from palletjax import dataset
     from palletjax.io import atomic_write_json
-    from palletjax.physics import recorded_configs
+    from palletjax.physics import parse_physics_settings, recorded_configs
+
+    overrides = parse_physics_settings(args.physics)
+    if overrides and args.add:
+        raise ValueError("--physics changes the physics, and --add pools with the stored draws, which ran "
+                         "the recorded physics: replace them instead (leave out --add)")
 
     source = dataset.Dataset(args.data)
     if not source.shards:
@@ -307,16 +312,18 @@ def relabel(args: argparse.Namespace) -> int:
     target = dataset.Dataset(args.out)  # first: a wrong --out is refused before any planning
     done = target.hashes()  # checks the output's shards; a rerun skips the shards already written
     wanted = {"from": os.path.abspath(args.data), "draws": args.draws, "add": args.add, "seed": args.seed,
-              "pairs_per_call": args.pairs_per_call, "engine": args.engine}
+              "pairs_per_call": args.pairs_per_call, "engine": args.engine, "physics": overrides}
     for entry in target.shards:
-        last = {"engine": "mjx", **(history_of(entry.get("meta", {})) or [{}])[-1]}  # records before engines: MJX
+        # records before engines: MJX; before --physics: none changed
+        last = {"engine": "mjx", "physics": {}, **(history_of(entry.get("meta", {})) or [{}])[-1]}
         if {name: last.get(name) for name in wanted} != wanted:
             raise ValueError(f"--out {args.out} holds shard {entry['file']} relabelled with "
                              f"{ {name: last.get(name) for name in wanted} }, not {wanted}: use another --out")
     tasks = []
     for number, entry in enumerate(source.shards):
         meta = entry.get("meta", {})
-        env_config, physics_config = recorded_configs(meta, f"shard {entry['file']} of {args.data}", args.draws)
+        env_config, physics_config = recorded_configs(meta, f"shard {entry['file']} of {args.data}", args.draws,
+                                                      overrides)
         arrays = source.read_shard(entry)
         if set(arrays["sample_hash"].tolist()) <= done:
             continue  # written by an earlier run of the same command
@@ -340,7 +347,7 @@ def relabel(args: argparse.Namespace) -> int:
                 relabelled = dataset.relabel(shard_key, samples, labeller, env_config, add=args.add,
                                              pairs_per_call=args.pairs_per_call, progress=bar.update,
                                              cells_checked=args.add)  # checked above, before any physics
-                rollouts += int(samples.simulated.sum()) * args.draws
+                rollouts += int(relabelled.simulated.sum()) * args.draws  # --physics may plan other cells
                 info = {**wanted, "shard": entry["file"], "draws_total": sorted(set(relabelled.num_draws.tolist())),
                         "device": device}
                 # Records from before engines were named: the last replacing relabel's engine, or else MJX.
@@ -363,7 +370,7 @@ def relabel(args: argparse.Namespace) -> int:
     if args.json:
         atomic_write_json(args.json, {"written": written, "samples": len(target), "draws": draws, "rollouts": rollouts,
                                       "seconds": elapsed, "add": args.add, "seed": args.seed, "engine": args.engine,
-                                      "device": device, "shards": summary})
+                                      "physics": overrides, "device": device, "shards": summary})
     return 0
 
 
@@ -478,6 +485,10 @@ def build_parser() -> argparse.ArgumentParser:
                                 help="pool the fresh draws with the stored ones (K + draws) instead of replacing them")
     relabel_parser.add_argument("--seed", type=int, default=0, help="key of the fresh draws (never collect's)")
     relabel_parser.add_argument("--pairs-per-call", type=int, default=256, help="samples per labeller call")
+    relabel_parser.add_argument("--physics", nargs="+", default=[], metavar="FIELD=VALUE",
+                                help="PhysicsConfig fields to change from each shard's recorded physics, e.g. "
+                                     "settle_time=1.0 rest_after=0.3 rest_speed=0.02 (the defaults since "
+                                     "2026-12-20); the output records them (not with --add)")
     _add_engine_arguments(relabel_parser)
     relabel_parser.add_argument("--json", default=None, help="write the summary here")
     relabel_parser.set_defaults(handler=relabel)

@@ -105,8 +105,9 @@ class PhysicsConfig:
     # Early exit: the labeller's rollouts run in segments of `check_every` s and stop at the first check
     # where the verdict is settled: a box past the move or turn threshold (unstable), or, from
     # `rest_after` on, every free box slower than `rest_speed` and `rest_spin` (stable). Finished rollouts
-    # free their batch slots for waiting ones. Off, every rollout runs the whole `settle_time` (the C
-    # reference always does). The physics judge of the environment always settles the whole time.
+    # free their batch slots for waiting ones; `CLabeller` stops its C rollouts by the same rule. Off,
+    # every rollout runs the whole `settle_time` (the C references always do: `reference_stability`,
+    # `local_reference_stability`). The physics judge of the environment always settles the whole time.
     # With the 1.0 s settle time the rule of 0.5 s days (0.05 in/s from 0.2 s) called 2 of 384 CPU
     # rollouts stable that fell later (slow tippers on an edge); this one changed none, for 3.5x fewer
     # steps than whole length (experiments/results/early_exit_settle1_cpu.json).
@@ -190,16 +191,48 @@ RAN_BEFORE_FIELD = {
 }
 
 
-def recorded_configs(meta: dict, where: str, num_draws: int | None = None) -> tuple[EnvConfig, PhysicsConfig]:
+def parse_physics_settings(settings: list[str] | tuple[str, ...]) -> dict:
+    """PhysicsConfig fields from 'FIELD=VALUE' strings (a CLI's), each VALUE read as its field's type:
+    a number, true/false, or comma-separated integers for `free_tiers` (empty for none). ValueError
+    naming the setting for an unknown field, a malformed value, or `num_draws` (its own flag)."""
+    fields = {field.name: field.default for field in dataclasses.fields(PhysicsConfig)}
+    parsed = {}
+    for setting in settings:
+        name, equals, text = setting.partition("=")
+        if not equals or name not in fields or name == "num_draws":
+            raise ValueError(f"physics setting {setting!r} must be FIELD=VALUE with FIELD one of "
+                             f"{sorted(set(fields) - {'num_draws'})} (num_draws is --draws)")
+        default = fields[name]
+        try:
+            if isinstance(default, bool):
+                if text.lower() not in ("true", "false"):
+                    raise ValueError(text)
+                value = text.lower() == "true"
+            elif isinstance(default, tuple):
+                value = tuple(int(part) for part in text.split(",") if part.strip())
+            else:
+                value = type(default)(text)
+        except ValueError:
+            kind = {bool: "true or false", tuple: "comma-separated integers", int: "an integer",
+                    float: "a number"}[type(default)]
+            raise ValueError(f"physics setting {setting!r}: {name} must be {kind}") from None
+        parsed[name] = value
+    dataclasses.replace(PhysicsConfig(), **parsed)  # each value's range, before any use
+    return parsed
+
+
+def recorded_configs(meta: dict, where: str, num_draws: int | None = None,
+                     overrides: dict | None = None) -> tuple[EnvConfig, PhysicsConfig]:
     """The EnvConfig and PhysicsConfig a dataset shard's meta records ('env', 'physics'), to label
     its states again the way they were labelled (`num_draws`: K of the new labels, else the recorded
-    K). A field the record lacks ran its behaviour from before it existed (`RAN_BEFORE_FIELD`).
-    ValueError naming `where` if the meta lacks them or they do not fit this version's configs."""
+    K; `overrides`: PhysicsConfig fields to change, say a longer settle time). A field the record
+    lacks ran its behaviour from before it existed (`RAN_BEFORE_FIELD`). ValueError naming `where` if
+    the meta lacks them or they do not fit this version's configs."""
     if "env" not in meta or "physics" not in meta:
         raise ValueError(f"{where} does not record the env and physics configs it was collected with "
                          "(meta 'env', 'physics')")
     env = {k: as_tuples(v) for k, v in meta["env"].items()}
-    physics = {**RAN_BEFORE_FIELD, **{k: as_tuples(v) for k, v in meta["physics"].items()}}
+    physics = {**RAN_BEFORE_FIELD, **{k: as_tuples(v) for k, v in meta["physics"].items()}, **(overrides or {})}
     if num_draws is not None:
         physics["num_draws"] = num_draws
     try:
@@ -1356,8 +1389,7 @@ def reference_stability(
             qpos[7 * count + 3 : 7 * count + 7] = [np.cos(yaw[m, k] / 2), 0.0, 0.0, np.sin(yaw[m, k] / 2)]
             mujoco.mj_resetData(model, data)
             data.qpos[:] = qpos
-            for _ in range(config.num_steps):
-                mujoco.mj_step(model, data)
+            mujoco.mj_step(model, data, nstep=config.num_steps)
             stable[m, k] = bool(np.all(_within_thresholds(qpos, data.qpos, config)))
     return stable
 
@@ -1372,18 +1404,52 @@ def _within_thresholds(start: np.ndarray, final: np.ndarray, config: PhysicsConf
     return (moved < config.move_threshold) & (turned < config.turn_threshold) & np.all(np.isfinite(final), -1)
 
 
-def local_reference_stability(scenes: Scene, config: PhysicsConfig) -> np.ndarray:
+def _c_settle(model, data, qpos: np.ndarray, active: np.ndarray, config: PhysicsConfig,
+              early_exit: bool) -> tuple[bool, int]:
+    """One C rollout from qpos (7F,) (SI) at rest: (stable, steps run), judged over the `active` (F,)
+    free boxes.
+
+    early_exit: the MJX labeller's rule (`_advance`), checked every `segment_steps`: stop at the first
+    check with a box past a threshold (unstable) or, from `rest_steps` on, every active box slower than
+    `rest_speed` and `rest_spin` (stable). Else (or with `config.early_exit` off) the whole settle time.
+    """
+    mujoco.mj_resetData(model, data)
+    data.qpos[:] = qpos
+    total = config.num_steps
+    segment = config.segment_steps if early_exit else total
+    steps = 0
+    while True:
+        mujoco.mj_step(model, data, nstep=min(segment, total - steps))
+        steps = min(steps + segment, total)
+        stable = bool(np.all(_within_thresholds(qpos, data.qpos, config) | ~active))
+        if steps >= total or not stable:
+            return stable, steps
+        velocity = data.qvel.reshape(-1, 6)  # a free joint's (linear m/s, angular rad/s), as `_at_rest`
+        slow = (np.linalg.norm(velocity[:, :3], axis=-1) / INCH < config.rest_speed) & (
+            np.rad2deg(np.linalg.norm(velocity[:, 3:], axis=-1)) < config.rest_spin)
+        if steps >= config.rest_steps and np.all(slow | ~active):
+            return stable, steps
+
+
+def local_reference_stability(scenes: Scene, config: PhysicsConfig, early_exit: bool = False) -> np.ndarray:
     """C MuJoCo on the MJX rollouts' own scenes: (R,) bool stable for a Scene of (R, F or S, ...) NumPy
     leaves (`drawn_scenes`, flattened), judged as the MJX rollouts judge (active free boxes only).
 
     The same boxes, free or fixed, as MJX simulates, in `scene_xml`'s model with `_scene_model`'s fields
     set: against `reference_stability` (every placed box free) it tells what the local scene leaves out
-    from where the two engines part on one scene. Whole-length rollouts (no early exit).
+    from where the two engines part on one scene. Whole-length rollouts unless `early_exit` (and
+    `config.early_exit`): then the MJX labeller's rule stops each one (`_c_settle`), as `CLabeller` runs.
     """
+    return _local_reference(scenes, config, early_exit)[0]
+
+
+def _local_reference(scenes: Scene, config: PhysicsConfig, early_exit: bool) -> tuple[np.ndarray, np.ndarray]:
+    """`local_reference_stability`'s (R,) bool stable and the (R,) int steps each rollout ran."""
     num_free, num_static = scenes.free_half_size.shape[1], scenes.static_half_size.shape[1]
     model = mujoco.MjModel.from_xml_string(scene_xml(num_free, num_static, config))
     data = mujoco.MjData(model)
     stable = np.zeros(scenes.free_half_size.shape[0], bool)
+    steps = np.zeros(len(stable), np.int64)
     for r in range(len(stable)):
         scene = jax.tree.map(lambda leaf: np.asarray(leaf[r], np.float64), scenes)
         free_half, mass = scene.free_half_size * INCH, scene.free_mass
@@ -1398,18 +1464,15 @@ def local_reference_stability(scenes: Scene, config: PhysicsConfig) -> np.ndarra
         # mj_setConst leaves the solver's mean inertia (the mean of diag M at rest) to be set here.
         mujoco.mj_setConst(model, data)
         model.stat.meaninertia = float(np.sum(3.0 * mass + inertia.sum(-1)) / (6 * num_free))
-        qpos = _initial_qpos(scene)
-        mujoco.mj_resetData(model, data)
-        data.qpos[:] = qpos
-        for _ in range(config.num_steps):
-            mujoco.mj_step(model, data)
-        stable[r] = bool(np.all(_within_thresholds(qpos, data.qpos, config) | ~scene.free_active))
-    return stable
+        stable[r], steps[r] = _c_settle(model, data, _initial_qpos(scene), scene.free_active, config, early_exit)
+    return stable, steps
 
 
 def _local_reference_task(task: tuple[Scene, PhysicsConfig]) -> np.ndarray:
-    """A pool task: (R,) bool stable for a Scene of (R, F or S, ...) NumPy leaves (`local_reference_stability`)."""
-    return local_reference_stability(*task)
+    """A pool task: (R,) bool stable for a Scene of (R, F or S, ...) NumPy leaves, as `CLabeller` runs
+    them (`local_reference_stability` with the config's early exit)."""
+    scenes, config = task
+    return local_reference_stability(scenes, config, early_exit=True)
 
 
 def usable_cores() -> int:
@@ -1427,7 +1490,8 @@ class CLabeller(_CellLabeller):
     it and kept until `close()` (or the end of a `with` block).
 
     For machines without an accelerator (the README's "Without an accelerator" has its measured rate
-    on 2 cores). Its rollouts run the whole `settle_time` (no early exit), and C and MJX part on a
+    on 2 cores). Its rollouts stop by the labeller's early-exit rule when `config.early_exit` is on
+    (whole length before 2026-12-20, whatever the shards of then record), and C and MJX part on a
     few draws of the same scene (about 1 % of draws in the agreement experiments), so labels from the
     two engines are close, not identical.
     """

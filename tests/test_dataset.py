@@ -24,7 +24,8 @@ from palletjax.cli import main
 from palletjax.dataset import Dataset, DatasetError
 from palletjax.env import Palletization
 from palletjax.heuristics import make_planner
-from palletjax.physics import RAN_BEFORE_FIELD, Labeller, Labels, PhysicsConfig, plan_cells, recorded_configs
+from palletjax.physics import (RAN_BEFORE_FIELD, Labeller, Labels, PhysicsConfig, parse_physics_settings, plan_cells,
+                               recorded_configs)
 from palletjax.types import EnvConfig
 
 from conftest import load_experiment, replay_heightmap
@@ -725,6 +726,19 @@ class KeyedLabeller:
         return Labels(probability, probability >= 0.5, labels.simulated, 2)
 
 
+def recording_labeller(monkeypatch) -> list:
+    """Puts a KeyedLabeller in the CLI's place that records the PhysicsConfig of each one made, in the list returned."""
+    seen = []
+
+    class Recording(KeyedLabeller):
+        def __init__(self, env_config, physics_config, devices=None):
+            seen.append(physics_config)
+            super().__init__(env_config, physics_config, devices)
+
+    monkeypatch.setattr("palletjax.physics.Labeller", Recording)
+    return seen
+
+
 def test_relabel_command_resumes_after_a_kill_with_the_draws_it_would_have_had(collected, tmp_path, monkeypatch):
     samples, _ = collected
     meta = {"env": dataclasses.asdict(COLLECT_CONFIG), "physics": dataclasses.asdict(PhysicsConfig(num_draws=1))}
@@ -755,14 +769,7 @@ def test_relabel_runs_an_old_shards_physics_as_it_ran(collected, tmp_path, monke
         del physics_fields[name]
     Dataset(str(tmp_path / "data")).append(samples, COLLECT_CONFIG,
                                            {"env": dataclasses.asdict(COLLECT_CONFIG), "physics": physics_fields})
-    seen = []
-
-    class Recording(KeyedLabeller):
-        def __init__(self, env_config, physics_config, devices=None):
-            seen.append(physics_config)
-            super().__init__(env_config, physics_config, devices)
-
-    monkeypatch.setattr("palletjax.physics.Labeller", Recording)
+    seen = recording_labeller(monkeypatch)
     assert main(["relabel", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "fresh"), "--draws", "2"]) == 0
     assert len(seen) == 1 and not seen[0].early_exit and not seen[0].static_new_box_first
     assert not seen[0].free_neighbours
@@ -771,6 +778,44 @@ def test_relabel_runs_an_old_shards_physics_as_it_ran(collected, tmp_path, monke
     recorded = Dataset(str(tmp_path / "fresh")).shards[0]["meta"]["physics"]
     assert recorded["early_exit"] is False and recorded["static_new_box_first"] is False
     assert recorded["free_neighbours"] is False
+
+
+def test_relabel_command_changes_the_recorded_physics_it_is_told_to(collected, tmp_path, monkeypatch, capsys):
+    """--physics FIELD=VALUE: the labeller runs the shard's recorded physics with those fields changed,
+    the output records them, and a rerun with other changes is refused; bad settings and --add are
+    refused before any physics."""
+    samples, _ = collected
+    data, out = str(tmp_path / "data"), str(tmp_path / "fresh")
+    recorded = PhysicsConfig(num_draws=1, settle_time=0.5, rest_after=0.2, rest_speed=0.05)
+    Dataset(data).append(samples, COLLECT_CONFIG, {"env": dataclasses.asdict(COLLECT_CONFIG),
+                                                   "physics": dataclasses.asdict(recorded)})
+    seen = recording_labeller(monkeypatch)
+    change = ["--physics", "settle_time=1.0", "rest_after=0.3", "rest_speed=0.02", "skip_floor=false"]
+    assert main(["relabel", "--data", data, "--out", out, "--draws", "2", *change, "--json", str(tmp_path / "s.json")]) == 0
+    wanted = dataclasses.replace(recorded, num_draws=2, settle_time=1.0, rest_after=0.3, rest_speed=0.02,
+                                 skip_floor=False)
+    assert seen == [wanted]
+    shard = Dataset(out).shards[0]["meta"]
+    assert shard["physics"] == json.loads(json.dumps(dataclasses.asdict(wanted)))
+    assert shard["relabel"][-1]["physics"] == {"settle_time": 1.0, "rest_after": 0.3, "rest_speed": 0.02,
+                                               "skip_floor": False}
+    assert json.load(open(tmp_path / "s.json"))["physics"]["settle_time"] == 1.0
+    capsys.readouterr()
+    for argv, message in (
+        ([*change[:2]], "relabelled with"),  # other changes than the shards in --out had
+        (["--physics", "settle=1"], "physics setting 'settle=1' must be FIELD=VALUE with FIELD one of"),
+        (["--physics", "num_draws=4"], "(num_draws is --draws)"),
+        (["--physics", "settle_time=long"], "settle_time must be a number"),
+        (["--physics", "skip_floor=1"], "skip_floor must be true or false"),
+        (["--physics", "max_free=2.5"], "max_free must be an integer"),
+        (["--physics", "settle_time=9"], "PhysicsConfig.settle_time must be in 0.01..5.0"),
+        (["--physics", "settle_time=1.0", "--add"], "--physics changes the physics, and --add pools"),
+    ):
+        assert main(["relabel", "--data", data, "--out", out, *argv]) == 2, argv
+        assert message in capsys.readouterr().err, argv
+    assert seen == [wanted]  # no labeller was made for any of them
+    assert parse_physics_settings(["free_tiers=1,2", "friction=0.4"]) == {"free_tiers": (1, 2), "friction": 0.4}
+    assert parse_physics_settings(["free_tiers="]) == {"free_tiers": ()}
 
 
 def test_relabel_replaces_or_pools_the_stored_draws(collected):

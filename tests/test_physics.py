@@ -453,9 +453,35 @@ def test_c_on_the_labellers_own_scenes_gives_its_rollouts_verdicts(labeller, tow
     assert 0 < in_c[clear].mean() < 1, "the scene needs stable and unstable cells off the edge"
 
 
+def test_c_early_exit_stops_settled_rollouts_with_the_whole_lengths_verdicts(labeller, tower, tower_labels):
+    # The MJX labeller's rule in C (CLabeller's rollouts): a toppling brick stops at the first check
+    # past a threshold, a resting one at the first check from rest_after on; off the knife edge the
+    # verdicts are the whole-length ones. The references run whole length.
+    cells = np.argwhere(np.asarray(tower_labels.simulated[0]))
+    flat = jnp.asarray(cells[:, 0] * ENV.pallet_width + cells[:, 1], jnp.int32)
+    states, dims, masses = stack([tower]), jnp.asarray([BRICK_DIMS]), jnp.asarray([BRICK_MASS], jnp.float32)
+    scenes = physics.drawn_scenes(KEY, states, dims, masses, jnp.zeros(len(cells), jnp.int32), flat, ENV, CONFIG, NOISY)
+    rows = jax.tree.map(lambda leaf: np.asarray(leaf).reshape((-1,) + leaf.shape[2:]), scenes)
+    whole, whole_steps = physics._local_reference(rows, CONFIG, early_exit=False)
+    early, early_steps = physics._local_reference(rows, CONFIG, early_exit=True)
+    np.testing.assert_array_equal(whole, physics.local_reference_stability(rows, CONFIG))  # whole by default
+    assert np.all(whole_steps == CONFIG.num_steps)
+    clear = np.repeat(~knife_edge(tower.heightmap, BRICK_DIMS, cells), CONFIG.num_draws)
+    np.testing.assert_array_equal(early[clear], whole[clear])
+    segment, checks = CONFIG.segment_steps, np.arange(1, CONFIG.num_steps // CONFIG.segment_steps + 1)
+    assert set(early_steps.tolist()) <= set((segment * checks).tolist()) | {CONFIG.num_steps}
+    stopped = early_steps < CONFIG.num_steps
+    assert np.any(stopped & ~early) and np.any(stopped & early), "both verdicts stop early on this scene"
+    assert np.all(early_steps[stopped & early] >= CONFIG.rest_steps)  # no rest verdict before rest_after
+    assert early_steps.sum() < 0.8 * whole_steps.sum()
+    # The switch off: whole length whatever the caller asks.
+    off = dataclasses.replace(CONFIG, early_exit=False)
+    np.testing.assert_array_equal(physics._local_reference(rows, off, early_exit=True)[1], whole_steps)
+
+
 def test_c_labeller_labels_as_the_mjx_labeller_does_on_its_draws(tower, tower_labels):
-    # physics.CLabeller: the same plan, scenes and draws, C MuJoCo in a process pool; whole-length
-    # rollouts (the MJX labeller here stops early), so only the knife edge may differ.
+    # physics.CLabeller: the same plan, scenes, draws and early-exit rule, C MuJoCo in a process pool,
+    # so only the knife edge may differ.
     c_labeller = physics.CLabeller(ENV, CONFIG, NOISY, workers=2)
     c_labels = label_one(c_labeller, KEY, tower)
     np.testing.assert_array_equal(np.asarray(c_labels.simulated), np.asarray(tower_labels.simulated))
