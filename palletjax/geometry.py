@@ -26,6 +26,13 @@ HULL_DIRECTIONS: tuple[tuple[int, int], ...] = (
 )  # fmt: skip
 
 
+def hull_edge_slack(reach: jax.Array, a: int, b: int, centre_x: jax.Array, centre_y: jax.Array) -> jax.Array:
+    """Inches the centre lies inside the hull polygon's edge with normal (a, b) (`HULL_DIRECTIONS`),
+    given reach = the max over supported unit cells of a x + b y at their centres: a cell's farthest
+    corner along (a, b) is (|a| + |b|) / 2 past its centre. Negative outside; -inf with no support."""
+    return (reach + 0.5 * (abs(a) + abs(b)) - (a * centre_x + b * centre_y)) / float(np.hypot(a, b))
+
+
 class PlacementFeatures(NamedTuple):
     """Per-corner-cell facts for one oriented box; every field is (L, W)."""
 
@@ -114,8 +121,7 @@ def placement_features(
             best_column = jnp.maximum(b * (first + 0.5), b * (last + 0.5))
             value = a * (i + 0.5) + best_column
             reach = jnp.where(row_supported[i], jnp.maximum(reach, value), reach)
-        slack = reach + 0.5 * (abs(a) + abs(b)) - (a * centre_x + b * centre_y)
-        com_slack = jnp.minimum(com_slack, slack / float(np.hypot(a, b)))
+        com_slack = jnp.minimum(com_slack, hull_edge_slack(reach, a, b, centre_x, centre_y))
     com_inside = com_slack > config.com_margin + 1e-6 if with_com else None
 
     geometric = geometric_feasible(resting, dims, config)
@@ -306,8 +312,7 @@ def placed_slacks(placed_corner: jax.Array, placed_dims: jax.Array, num_placed: 
         slack = jnp.inf
         for a, b in HULL_DIRECTIONS:  # the same circumscribing polygon as placement_features
             reach = jnp.max(jnp.where(supported, a * cells_x + b * cells_y, -jnp.inf))
-            edge = reach + 0.5 * (abs(a) + abs(b)) - (a * centre_x + b * centre_y)
-            slack = jnp.minimum(slack, edge / float(np.hypot(a, b)))
+            slack = jnp.minimum(slack, hull_edge_slack(reach, a, b, centre_x, centre_y))
         in_use = index < num_placed
         heightmap = jnp.where(cover & in_use, corner[2] + dims[2], heightmap)
         return heightmap, jnp.where(in_use, slack, jnp.inf).astype(jnp.float32)

@@ -575,14 +575,18 @@ class Batch(NamedTuple):
 
 
 def make_batch(data, indices: np.ndarray, valid: np.ndarray | None = None,
-               symmetries: np.random.Generator | None = None, masses: bool = False, slack: bool = False) -> Batch:
+               symmetries: np.random.Generator | None = None, masses: bool = False, slack: bool = False,
+               mass_inputs: MassInputs | None = None) -> Batch:
     """Gather rows of any object with heightmap, box_dims, probability, geometric (e.g. dataset.Samples);
     with `symmetries`, each row under a random symmetry of the pallet (`mirror_samples`); with `masses`,
     the rows' MassInputs too (`sample_masses`: the object needs the placed boxes and masses), with
-    their top boxes' support slack if `slack`."""
+    their top boxes' support slack if `slack`, taken from `mass_inputs` (`sample_masses` of every row
+    of `data`, host arrays) if given rather than computed for these rows."""
     heightmap, box_dims, probability, geometric = (
         np.asarray(getattr(data, name))[indices] for name in ("heightmap", "box_dims", "probability", "geometric"))
-    mass = sample_masses(data, indices, slack=slack) if masses else None
+    mass = None
+    if masses:
+        mass = sample_masses(data, indices, slack=slack) if mass_inputs is None else mass_inputs.rows(indices)
     if valid is not None:
         geometric = geometric & valid[:, None, None]
     if symmetries is not None:
@@ -750,8 +754,15 @@ def _compiled_eval_step(model_config: MaskModelConfig):
     return make_eval_step(MaskModel(model_config))
 
 
-def evaluate(model: MaskModel, params, data, batch_size: int = 256) -> dict:
-    """Metrics of `params` on every sample of `data` (host loop over fixed-size batches)."""
+def data_masses(model: MaskModel, data) -> MassInputs | None:
+    """`sample_masses` of every row of `data` for a network that reads mass planes, else None: they
+    never change, so a training run computes them once (`make_batch`'s `mass_inputs`)."""
+    return sample_masses(data, slack=model.config.uses_slack) if model.config.uses_masses else None
+
+
+def evaluate(model: MaskModel, params, data, batch_size: int = 256, mass_inputs: MassInputs | None = None) -> dict:
+    """Metrics of `params` on every sample of `data` (host loop over fixed-size batches);
+    `mass_inputs`: `data_masses(model, data)`, if already computed."""
     model.config.check_boxes(data.box_dims)
     eval_step = _compiled_eval_step(model.config)
     count = len(data.heightmap)
@@ -760,7 +771,8 @@ def evaluate(model: MaskModel, params, data, batch_size: int = 256) -> dict:
         indices = np.arange(begin, begin + batch_size)
         valid = indices < count
         counts = eval_step(params, make_batch(data, np.minimum(indices, count - 1), valid,
-                                              masses=model.config.uses_masses, slack=model.config.uses_slack))
+                                              masses=model.config.uses_masses, slack=model.config.uses_slack,
+                                              mass_inputs=mass_inputs))
         total = counts if total is None else add_counts(total, counts)
     if total is None:
         total = metric_counts(jnp.zeros((0,)), jnp.zeros((0,)), jnp.zeros((0,), bool))  # every count 0
@@ -895,6 +907,8 @@ def train(
             log(f"resumed from {checkpoint_dir} at epoch {start_epoch}, step {step}")
 
     stopped = stale >= config.patience
+    train_masses = data_masses(model, train_data)
+    validation_masses = data_masses(model, validation_data) if validation_count else None
     for epoch in range(start_epoch, config.epochs):
         if stopped:
             break
@@ -905,7 +919,8 @@ def train(
         bar = tqdm(order, desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch", disable=not progress, leave=False)
         for indices in bar:
             batch = make_batch(train_data, indices, symmetries=symmetries if config.augment else None,
-                               masses=model.config.uses_masses, slack=model.config.uses_slack)
+                               masses=model.config.uses_masses, slack=model.config.uses_slack,
+                               mass_inputs=train_masses)
             params, opt_state, loss = train_step(params, opt_state, batch)
             losses.append(loss)
             step += 1
@@ -914,7 +929,7 @@ def train(
         record = {"epoch": epoch + 1, "step": step, "train/loss": train_loss,
                   "train/samples_per_second": order.size / max(seconds, 1e-9)}
         if validation_count:
-            metrics = evaluate(model, params, validation_data, config.batch_size)
+            metrics = evaluate(model, params, validation_data, config.batch_size, validation_masses)
             record.update({f"validation/{name}": value for name, value in metrics.items()})
         score = selection_score(record, config.select_on)  # without a validation split, the training loss
         if best_score is None or score > best_score:

@@ -722,6 +722,14 @@ def test_make_batch_with_symmetries_applies_mirror_samples():
     slack = np.asarray(with_slack.masses.slack)
     np.testing.assert_allclose(slack, np.where(np.asarray(batch.heightmap) > 0, 1.5, mask_model.SLACK_SCALE), atol=1e-6)
     np.testing.assert_array_equal(slack, mask_model.mirror_grid(mask_model.sample_masses(boxed, slack=True).slack, flip))
+    # The planes of every row computed once (a training run's `data_masses`) give the same batch.
+    table = mask_model.sample_masses(boxed, slack=True)
+    rows = indices[::-1]
+    from_table = mask_model.make_batch(boxed, rows, symmetries=np.random.default_rng(3), masses=True, slack=True,
+                                       mass_inputs=table)
+    computed = mask_model.make_batch(boxed, rows, symmetries=np.random.default_rng(3), masses=True, slack=True)
+    for field in ("box", "top", "slack"):
+        np.testing.assert_array_equal(getattr(from_table.masses, field), getattr(computed.masses, field))
     with pytest.raises(ValueError, match="a transpose needs a square pallet, got 8 x 7"):
         mask_model.mirror_grid(np.zeros((1, 8, 7)), np.array([[False, False, True]]))
 
