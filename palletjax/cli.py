@@ -235,7 +235,8 @@ def collect(args: argparse.Namespace) -> int:
             "iteration": args.iteration, "states": args.states, "orientations": list(orientations),
             "episodes_per_batch": args.episodes_per_batch, "states_per_episode": args.states_per_episode,
             "physics": dataclasses.asdict(physics_config), "env": dataclasses.asdict(config),
-            "engine": args.engine, "device": device}
+            "engine": args.engine, "device": device,
+            **({"c_early_exit": physics_config.early_exit} if args.engine == "c" else {})}  # physics.recorded_configs
     start, written = time.perf_counter(), [0]
 
     def write(batch: int, samples) -> None:  # each labelled batch appended at once: a kill loses only the one in flight
@@ -287,9 +288,9 @@ def relabel(args: argparse.Namespace) -> int:
 
     from palletjax import dataset
     from palletjax.io import atomic_write_json
-    from palletjax.physics import parse_physics_settings, recorded_configs
+    from palletjax.physics import parse_physics_settings, recorded_configs, recorded_engine
 
-    overrides = parse_physics_settings(args.physics)
+    overrides = json.loads(json.dumps(parse_physics_settings(args.physics)))  # as a record stores it: lists
     if overrides and args.add:
         raise ValueError("--physics changes the physics, and --add pools with the stored draws, which ran "
                          "the recorded physics: replace them instead (leave out --add)")
@@ -350,13 +351,14 @@ def relabel(args: argparse.Namespace) -> int:
                 rollouts += int(relabelled.simulated.sum()) * args.draws  # --physics may plan other cells
                 info = {**wanted, "shard": entry["file"], "draws_total": sorted(set(relabelled.num_draws.tolist())),
                         "device": device}
-                # Records from before engines were named: the last replacing relabel's engine, or else MJX.
-                stored_engine = meta.get("engine") or next(
-                    (record.get("engine", "mjx") for record in reversed(history_of(meta)) if not record.get("add")), "mjx")
-                made_by = ({"engine": _pooled(stored_engine, args.engine), "device": _devices(meta.get("device"), device)}
+                made_by = ({"engine": _pooled(recorded_engine(meta), args.engine),
+                            "device": _devices(meta.get("device"), device)}
                            if args.add else {"engine": args.engine, "device": device})
+                # What C draws ran (physics.recorded_configs): pooled ones ran the recorded physics, as the stored.
+                c_rule = {"c_early_exit": physics_config.early_exit} if "c" in made_by["engine"].split("+") else {}
                 written += target.append(relabelled, env_config, {
-                    **meta, "physics": dataclasses.asdict(physics_config), **made_by,
+                    **{name: value for name, value in meta.items() if name != "c_early_exit"},
+                    "physics": dataclasses.asdict(physics_config), **made_by, **c_rule,
                     "relabel": [*history_of(meta), info]})
                 summary.append(dataset.summarize(relabelled))
     finally:

@@ -106,8 +106,8 @@ class PhysicsConfig:
     # where the verdict is settled: a box past the move or turn threshold (unstable), or, from
     # `rest_after` on, every free box slower than `rest_speed` and `rest_spin` (stable). Finished rollouts
     # free their batch slots for waiting ones; `CLabeller` stops its C rollouts by the same rule. Off,
-    # every rollout runs the whole `settle_time` (the C references always do: `reference_stability`,
-    # `local_reference_stability`). The physics judge of the environment always settles the whole time.
+    # every rollout runs the whole `settle_time` (the C references do: `reference_stability` always,
+    # `local_reference_stability` by default). The physics judge of the environment always settles the whole time.
     # With the 1.0 s settle time the rule of 0.5 s days (0.05 in/s from 0.2 s) called 2 of 384 CPU
     # rollouts stable that fell later (slow tippers on an edge); this one changed none, for 3.5x fewer
     # steps than whole length (experiments/results/early_exit_settle1_cpu.json).
@@ -194,7 +194,8 @@ RAN_BEFORE_FIELD = {
 def parse_physics_settings(settings: list[str] | tuple[str, ...]) -> dict:
     """PhysicsConfig fields from 'FIELD=VALUE' strings (a CLI's), each VALUE read as its field's type:
     a number, true/false, or comma-separated integers for `free_tiers` (empty for none). ValueError
-    naming the setting for an unknown field, a malformed value, or `num_draws` (its own flag)."""
+    naming the setting for an unknown field, a malformed value or one out of its range, or
+    `num_draws` (its own flag)."""
     fields = {field.name: field.default for field in dataclasses.fields(PhysicsConfig)}
     parsed = {}
     for setting in settings:
@@ -216,9 +217,20 @@ def parse_physics_settings(settings: list[str] | tuple[str, ...]) -> dict:
             kind = {bool: "true or false", tuple: "comma-separated integers", int: "an integer",
                     float: "a number"}[type(default)]
             raise ValueError(f"physics setting {setting!r}: {name} must be {kind}") from None
+        # Its own range now (beside the widest max_free, no tiers); with the fields it joins where it
+        # meets a config (`recorded_configs`): max_free=2 alone fits a record whose tiers are (1,).
+        dataclasses.replace(PhysicsConfig(max_free=32, free_tiers=()), **{name: value})
         parsed[name] = value
-    dataclasses.replace(PhysicsConfig(), **parsed)  # each value's range, before any use
     return parsed
+
+
+def recorded_engine(meta: dict) -> str:
+    """The engine a shard's labels came from ('mjx', 'c', or 'mjx+c' for pooled draws): its meta's
+    'engine', or for records from before engines were named the last replacing relabel's, else MJX."""
+    history = meta.get("relabel") or []
+    history = history if isinstance(history, list) else [history]  # one dict before they became a list
+    return meta.get("engine") or next(
+        (record.get("engine", "mjx") for record in reversed(history) if not record.get("add")), "mjx")
 
 
 def recorded_configs(meta: dict, where: str, num_draws: int | None = None,
@@ -226,13 +238,19 @@ def recorded_configs(meta: dict, where: str, num_draws: int | None = None,
     """The EnvConfig and PhysicsConfig a dataset shard's meta records ('env', 'physics'), to label
     its states again the way they were labelled (`num_draws`: K of the new labels, else the recorded
     K; `overrides`: PhysicsConfig fields to change, say a longer settle time). A field the record
-    lacks ran its behaviour from before it existed (`RAN_BEFORE_FIELD`). ValueError naming `where` if
-    the meta lacks them or they do not fit this version's configs."""
+    lacks ran its behaviour from before it existed (`RAN_BEFORE_FIELD`). C MuJoCo's rollouts
+    (`CLabeller`) ran whole length until 2026-12-20 whatever `early_exit` the shard records; shards
+    with C draws since then record what they ran as meta 'c_early_exit', and those without it read
+    as whole length. ValueError naming `where` if the meta lacks them or they do not fit this
+    version's configs."""
     if "env" not in meta or "physics" not in meta:
         raise ValueError(f"{where} does not record the env and physics configs it was collected with "
                          "(meta 'env', 'physics')")
     env = {k: as_tuples(v) for k, v in meta["env"].items()}
-    physics = {**RAN_BEFORE_FIELD, **{k: as_tuples(v) for k, v in meta["physics"].items()}, **(overrides or {})}
+    physics = {**RAN_BEFORE_FIELD, **{k: as_tuples(v) for k, v in meta["physics"].items()}}
+    if "c" in recorded_engine(meta).split("+"):
+        physics["early_exit"] = bool(meta.get("c_early_exit", False))
+    physics.update({k: as_tuples(v) for k, v in (overrides or {}).items()})
     if num_draws is not None:
         physics["num_draws"] = num_draws
     try:
@@ -240,6 +258,8 @@ def recorded_configs(meta: dict, where: str, num_draws: int | None = None,
     except TypeError as error:  # a field this version of the configs does not have
         raise ValueError(f"{where}: its recorded configs do not fit this palletjax's EnvConfig and "
                          f"PhysicsConfig ({error})") from error
+    except ValueError as error:  # a value out of range (an override, or a record of another version's ranges)
+        raise ValueError(f"{where}: {error}") from error
 
 
 def default_tiers(max_free: int) -> tuple[int, ...]:

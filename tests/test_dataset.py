@@ -731,11 +731,12 @@ def recording_labeller(monkeypatch) -> list:
     seen = []
 
     class Recording(KeyedLabeller):
-        def __init__(self, env_config, physics_config, devices=None):
+        def __init__(self, env_config, physics_config, devices=None, workers=None):
             seen.append(physics_config)
             super().__init__(env_config, physics_config, devices)
 
     monkeypatch.setattr("palletjax.physics.Labeller", Recording)
+    monkeypatch.setattr("palletjax.physics.CLabeller", Recording)  # --engine c
     return seen
 
 
@@ -790,16 +791,28 @@ def test_relabel_command_changes_the_recorded_physics_it_is_told_to(collected, t
     Dataset(data).append(samples, COLLECT_CONFIG, {"env": dataclasses.asdict(COLLECT_CONFIG),
                                                    "physics": dataclasses.asdict(recorded)})
     seen = recording_labeller(monkeypatch)
-    change = ["--physics", "settle_time=1.0", "rest_after=0.3", "rest_speed=0.02", "skip_floor=false"]
-    assert main(["relabel", "--data", data, "--out", out, "--draws", "2", *change, "--json", str(tmp_path / "s.json")]) == 0
+    change = ["--physics", "settle_time=1.0", "rest_after=0.3", "rest_speed=0.02", "skip_floor=false", "free_tiers=1,2"]
+    argv = ["relabel", "--data", data, "--out", out, "--draws", "2", *change]
+    assert main([*argv, "--json", str(tmp_path / "s.json")]) == 0
     wanted = dataclasses.replace(recorded, num_draws=2, settle_time=1.0, rest_after=0.3, rest_speed=0.02,
-                                 skip_floor=False)
+                                 skip_floor=False, free_tiers=(1, 2))
     assert seen == [wanted]
     shard = Dataset(out).shards[0]["meta"]
     assert shard["physics"] == json.loads(json.dumps(dataclasses.asdict(wanted)))
     assert shard["relabel"][-1]["physics"] == {"settle_time": 1.0, "rest_after": 0.3, "rest_speed": 0.02,
-                                               "skip_floor": False}
+                                               "skip_floor": False, "free_tiers": [1, 2]}
+    assert "c_early_exit" not in shard  # MJX labels
     assert json.load(open(tmp_path / "s.json"))["physics"]["settle_time"] == 1.0
+    assert main(argv) == 0 and len(seen) == 1  # a rerun finds every shard written: nothing labelled
+    # C labels record what their rollouts ran, and a relabel of them reads it back.
+    c_out = str(tmp_path / "c")
+    assert main(["relabel", "--data", data, "--out", c_out, "--engine", "c", "--physics", "early_exit=true"]) == 0
+    assert Dataset(c_out).shards[0]["meta"]["c_early_exit"] is True and seen[-1].early_exit
+    assert main(["relabel", "--data", c_out, "--out", str(tmp_path / "c2"), "--engine", "c"]) == 0
+    assert seen[-1].early_exit and Dataset(str(tmp_path / "c2")).shards[0]["meta"]["c_early_exit"] is True
+    assert main(["relabel", "--data", c_out, "--out", str(tmp_path / "m"), "--physics", "early_exit=false"]) == 0
+    assert "c_early_exit" not in Dataset(str(tmp_path / "m")).shards[0]["meta"] and not seen[-1].early_exit
+    seen.clear()
     capsys.readouterr()
     for argv, message in (
         ([*change[:2]], "relabelled with"),  # other changes than the shards in --out had
@@ -813,7 +826,7 @@ def test_relabel_command_changes_the_recorded_physics_it_is_told_to(collected, t
     ):
         assert main(["relabel", "--data", data, "--out", out, *argv]) == 2, argv
         assert message in capsys.readouterr().err, argv
-    assert seen == [wanted]  # no labeller was made for any of them
+    assert seen == []  # no labeller was made for any of them
     assert parse_physics_settings(["free_tiers=1,2", "friction=0.4"]) == {"free_tiers": (1, 2), "friction": 0.4}
     assert parse_physics_settings(["free_tiers="]) == {"free_tiers": ()}
 
@@ -880,6 +893,14 @@ def test_recorded_configs_rebuild_a_shards_configs_and_name_what_is_wrong():
     # A record from before a field existed gets the behaviour its labels ran then.
     old = {**meta, "physics": {k: v for k, v in meta["physics"].items() if k not in RAN_BEFORE_FIELD}}
     assert recorded_configs(old, "shard x")[1] == PhysicsConfig(num_draws=4, **RAN_BEFORE_FIELD)
+    # C draws ran whole length until they recorded `c_early_exit` (2026-12-20), whatever `early_exit` says.
+    assert meta["physics"]["early_exit"] is True
+    for engine in ("c", "mjx+c"):
+        assert recorded_configs({**meta, "engine": engine}, "shard x")[1].early_exit is False
+        assert recorded_configs({**meta, "engine": engine, "c_early_exit": True}, "shard x")[1].early_exit is True
+    assert recorded_configs({**meta, "engine": "mjx"}, "shard x")[1].early_exit is True
+    before_engines = {**meta, "relabel": [{"engine": "c"}, {"engine": "mjx", "add": True}]}  # the last replacing: C
+    assert recorded_configs(before_engines, "shard x")[1].early_exit is False
     with pytest.raises(ValueError, match=r"shard x does not record the env and physics configs .*\(meta 'env', 'physics'\)"):
         recorded_configs({"env": meta["env"]}, "shard x")
     with pytest.raises(ValueError, match="shard x: its recorded configs do not fit this palletjax's EnvConfig"):

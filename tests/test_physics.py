@@ -453,7 +453,7 @@ def test_c_on_the_labellers_own_scenes_gives_its_rollouts_verdicts(labeller, tow
     assert 0 < in_c[clear].mean() < 1, "the scene needs stable and unstable cells off the edge"
 
 
-def test_c_early_exit_stops_settled_rollouts_with_the_whole_lengths_verdicts(labeller, tower, tower_labels):
+def test_c_early_exit_stops_settled_rollouts_with_the_whole_lengths_verdicts(labeller, tower, tower_labels, monkeypatch):
     # The MJX labeller's rule in C (CLabeller's rollouts): a toppling brick stops at the first check
     # past a threshold, a resting one at the first check from rest_after on; off the knife edge the
     # verdicts are the whole-length ones. The references run whole length.
@@ -477,6 +477,19 @@ def test_c_early_exit_stops_settled_rollouts_with_the_whole_lengths_verdicts(lab
     # The switch off: whole length whatever the caller asks.
     off = dataclasses.replace(CONFIG, early_exit=False)
     np.testing.assert_array_equal(physics._local_reference(rows, off, early_exit=True)[1], whole_steps)
+    # Checks that do not divide the settle time: 38 steps apart, the last segment cut at 100.
+    ragged = dataclasses.replace(CONFIG, check_every=0.15)
+    stops, stop_steps = physics._local_reference(rows, ragged, early_exit=True)
+    assert set(stop_steps.tolist()) <= {38, 76, 100} and np.any(stop_steps < 100)
+    np.testing.assert_array_equal(stops[clear], whole[clear])
+    # CLabeller's pool tasks ask for the early exit.
+    asked = []
+    real = physics.local_reference_stability
+    monkeypatch.setattr(physics, "local_reference_stability",
+                        lambda scenes, config, early_exit=False: asked.append(early_exit) or real(scenes, config, early_exit))
+    physics.CLabeller(ENV, CONFIG, NOISY, workers=1).rollout_cells(KEY, states, dims, masses, np.zeros(2, np.int32),
+                                                                   np.asarray(flat[:2]))
+    assert asked and all(asked)
 
 
 def test_c_labeller_labels_as_the_mjx_labeller_does_on_its_draws(tower, tower_labels):
