@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     cells = samples.geometric
     truth = samples.probability >= 0.5
     stable_count = np.rint(samples.probability * draws[0]).astype(int)
-    knife = np.abs(stable_count / draws[0] - 0.5) <= mask_iou.KNIFE_EDGE + 1e-9
+    knife = mask_iou.on_knife_edge(stable_count, draws[0])
     edge = cells & (np.abs(planes["com_slack"]) < settle_time.EDGE_TOLERANCE)
     masks = {"com": planes["com"]}
     for run in args.run:

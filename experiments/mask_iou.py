@@ -53,6 +53,11 @@ SWEEP = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)  # its operating points, also scored
 KNIFE_EDGE = 0.125  # labels with |k / K - 0.5| <= this are the knife edge in the printed error summary
 
 
+def on_knife_edge(stable_count, draws) -> np.ndarray:
+    """bool (of the counts' shape): a label of `stable_count` stable draws of `draws` is on the knife edge."""
+    return np.abs(np.asarray(stable_count) / draws - 0.5) <= KNIFE_EDGE + 1e-9
+
+
 def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: int = 512) -> dict[str, np.ndarray]:
     """(M, L, W) planes of each sample's (heightmap, oriented box) from one `placement_features` pass:
     the support-rule and CoM masks (bool) and the centre's distance inside its support hull
@@ -234,7 +239,7 @@ def knife_edge_summary(rows: list[dict]) -> dict:
     summary, names = {}, rows[0]["errors"] if rows else ()
     for part in ("knife_edge", "elsewhere"):
         chosen = [row for row in rows
-                  if (abs(row["stable"] / row["draws"] - 0.5) <= KNIFE_EDGE + 1e-9) == (part == "knife_edge")]
+                  if bool(on_knife_edge(row["stable"], row["draws"])) == (part == "knife_edge")]
         oracle = [row["oracle_errors"] for row in chosen]
         summary[part] = {"cells": sum(row["cells"] for row in chosen),
                          "errors": {name: sum(row["errors"][name] for row in chosen) for name in names},

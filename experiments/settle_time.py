@@ -68,7 +68,7 @@ def compare(probability: np.ndarray, reference: np.ndarray, draws: int) -> dict:
             "stable_fraction": float(np.mean(stable)), "agreement": float(np.mean(stable == truth)),
             "turned_unstable": int(np.sum(truth & ~stable)), "turned_stable": int(np.sum(~truth & stable)),
             "mean_abs_dp": float(np.mean(np.abs(probability - reference))), "iou": scored["iou"],
-            "knife_edge": float(np.mean(np.abs(counts / draws - 0.5) <= mask_iou.KNIFE_EDGE + 1e-9)),
+            "knife_edge": float(np.mean(mask_iou.on_knife_edge(counts, draws))),
             "stable_counts": np.bincount(counts, minlength=draws + 1).tolist()}
 
 
