@@ -8,7 +8,8 @@ averaged over the pallet's symmetries) and of the centre-of-mass rule against th
 k of K with |k / K - 1/2| <= 1/8, as `mask_iou.py`) and centre on its hull's edge or not; beside the
 errors an oracle that knew every cell's probability is expected to make, from the per-count rates
 of a `mask_iou.py` report of the same samples (`--oracle-from`, its `errors_by_label_count`, under
-the label-noise fit). Samples whose input the `--exclude-seen` folders hold are dropped, as
+the label-noise fit). Each group's errors are also counted as false-stable ones (predicted stable,
+physically unstable) and as those on cells the labeller decided without simulating. Samples whose input the `--exclude-seen` folders hold are dropped, as
 `mask_iou.py` drops them, so the totals match its report.
 
     python experiments/edge_errors.py --data experiments/results/mask_h100b/eval_c --run runs/slack13 \\
@@ -91,7 +92,12 @@ def main(argv: list[str] | None = None) -> int:
             table[f"{region}/{part}"] = {
                 "cells": int(chosen.sum()),
                 "oracle_errors": None if rate is None else float(rate[stable_count[chosen]].sum()),
-                "errors": {name: int(((mask != truth) & chosen).sum()) for name, mask in masks.items()}}
+                "errors": {name: int(((mask != truth) & chosen).sum()) for name, mask in masks.items()},
+                # of those errors: predicted stable, physically unstable (the dangerous kind), and on
+                # cells decided without simulation (the labeller's shortcuts: floor, solid, toppling)
+                "false_stable": {name: int((mask & ~truth & chosen).sum()) for name, mask in masks.items()},
+                "unsimulated": {name: int(((mask != truth) & chosen & ~samples.simulated).sum())
+                                for name, mask in masks.items()}}
     out = {"data": [os.path.abspath(folder) for folder in args.data], "samples": len(samples),
            "excluded_as_seen": dropped, "runs": [os.path.abspath(run) for run in args.run],
            "oracle_from": os.path.abspath(args.oracle_from), "draws": draws[0], "feasible_cells": int(cells.sum()),
@@ -100,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_json(args.out, out)
     print(f"{len(samples)} samples, {int(cells.sum())} feasible cells, {int(edge.sum())} with the centre on the hull's edge")
     for group, row in table.items():
-        errors = ", ".join(f"{name} {count}" for name, count in row["errors"].items())
+        errors = ", ".join(f"{name} {count} ({row['false_stable'][name]} false-stable)"
+                           for name, count in row["errors"].items())
         oracle = "" if row["oracle_errors"] is None else f"oracle {row['oracle_errors']:8.1f}  "
         print(f"{group:32s} cells {row['cells']:7d}  {oracle}{errors}")
     print(f"written to {args.out}")

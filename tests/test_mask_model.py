@@ -806,6 +806,13 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     # K = 1 labels: mask_iou fits no spread, so neither reports an oracle
     assert all(row["oracle_errors"] is None for row in rows) and all(g["oracle_errors"] is None for g in groups)
     assert all(set(group["errors"]) == {"com", "run", "run_symmetric"} for group in groups)
+    # the false-stable errors are mask_iou's false-stable rate times the unstable cells; both splits
+    # are parts of the errors
+    learned = table["denoised"]["learned"]
+    unstable = learned["cells"] * (1.0 - learned["stable_fraction"])
+    assert sum(group["false_stable"]["run"] for group in groups) == round(learned["false_stable_rate"] * unstable)
+    assert all(0 <= group[part][name] <= group["errors"][name]
+               for group in groups for part in ("false_stable", "unsimulated") for name in group["errors"])
 
     # Samples of another pallet height would be normalised wrongly: refused, naming both pallets.
     taller = str(tmp_path / "taller")
