@@ -9,8 +9,9 @@ k of K with |k / K - 1/2| <= 1/8, as `mask_iou.py`) and centre on its hull's edg
 errors an oracle that knew every cell's probability is expected to make, from the per-count rates
 of a `mask_iou.py` report of the same samples (`--oracle-from`, its `errors_by_label_count`, under
 the label-noise fit). Each group's errors are also counted as false-stable ones (predicted stable,
-physically unstable) and as those on cells the labeller decided without simulating. Samples whose input the `--exclude-seen` folders hold are dropped, as
-`mask_iou.py` drops them, so the totals match its report.
+physically unstable) and as those on cells the labeller decided without simulating. Samples whose
+input the `--exclude-seen` folders hold are dropped, as `mask_iou.py` drops them, so the totals
+match its report.
 
     python experiments/edge_errors.py --data experiments/results/mask_h100b/eval_c --run runs/slack13 \\
         --exclude-seen experiments/results/mask_h100b/train experiments/results/mask_h100b/train_c \\

@@ -798,7 +798,12 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     # same errors mask_iou.py counts, and its oracle is mask_iou's per-count rates summed.
     edge_errors = load_experiment("edge_errors")
     split = str(tmp_path / "edge.json")
-    assert edge_errors.main(["--data", data, "--run", run, "--oracle-from", out, "--out", split]) == 0
+    # The same samples with every other feasible cell marked as decided without simulation (the
+    # scenes simulate all of theirs): the errors and labels are unchanged, the unsimulated split is not 0.
+    half = scenes.simulated & (np.indices(scenes.simulated.shape[1:]).sum(axis=0) % 2 == 0)
+    half_data = str(tmp_path / "half_simulated")
+    dataset.Dataset(half_data).append(scenes.replace(simulated=half), SCENE_CONFIG)
+    assert edge_errors.main(["--data", half_data, "--run", run, "--oracle-from", out, "--out", split]) == 0
     groups = json.load(open(split))["table"].values()
     assert sum(group["cells"] for group in groups) == table["denoised"]["support"]["cells"]
     for name, mask in (("run", "learned"), ("com", "com")):
@@ -806,11 +811,15 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     # K = 1 labels: mask_iou fits no spread, so neither reports an oracle
     assert all(row["oracle_errors"] is None for row in rows) and all(g["oracle_errors"] is None for g in groups)
     assert all(set(group["errors"]) == {"com", "run", "run_symmetric"} for group in groups)
-    # the false-stable errors are mask_iou's false-stable rate times the unstable cells; both splits
-    # are parts of the errors
-    learned = table["denoised"]["learned"]
-    unstable = learned["cells"] * (1.0 - learned["stable_fraction"])
-    assert sum(group["false_stable"]["run"] for group in groups) == round(learned["false_stable_rate"] * unstable)
+    # the false-stable errors are mask_iou's false-stable rate times the unstable cells
+    for name, mask in (("run", "learned"), ("com", "com")):
+        scored = table["denoised"][mask]
+        unstable = scored["cells"] * (1.0 - scored["stable_fraction"])
+        assert sum(group["false_stable"][name] for group in groups) == round(scored["false_stable_rate"] * unstable)
+    # the CoM rule's errors on the unmarked cells, counted here from its own plane
+    com = mask_iou.placement_planes(scenes, 8)["com"]
+    expected = int(((com != (scenes.probability >= 0.5)) & scenes.geometric & ~half).sum())
+    assert expected > 0 and sum(group["unsimulated"]["com"] for group in groups) == expected
     assert all(0 <= group[part][name] <= group["errors"][name]
                for group in groups for part in ("false_stable", "unsimulated") for name in group["errors"])
 
