@@ -207,7 +207,7 @@ def collect(args: argparse.Namespace) -> int:
     from palletjax.env import Palletization
     from palletjax.heuristics import make_planner
     from palletjax.io import atomic_write_json
-    from palletjax.physics import PhysicsConfig, default_tiers
+    from palletjax.physics import PhysicsConfig, c_rule_record, default_tiers
 
     physics_overrides = {name: getattr(args, name) for name in
                          ("max_free", "max_static", "settle_time", "contacts_per_free_body")
@@ -235,8 +235,7 @@ def collect(args: argparse.Namespace) -> int:
             "iteration": args.iteration, "states": args.states, "orientations": list(orientations),
             "episodes_per_batch": args.episodes_per_batch, "states_per_episode": args.states_per_episode,
             "physics": dataclasses.asdict(physics_config), "env": dataclasses.asdict(config),
-            "engine": args.engine, "device": device,
-            **({"c_early_exit": physics_config.early_exit} if args.engine == "c" else {})}  # physics.recorded_configs
+            "engine": args.engine, "device": device, **c_rule_record(args.engine, physics_config)}
     start, written = time.perf_counter(), [0]
 
     def write(batch: int, samples) -> None:  # each labelled batch appended at once: a kill loses only the one in flight
@@ -288,7 +287,8 @@ def relabel(args: argparse.Namespace) -> int:
 
     from palletjax import dataset
     from palletjax.io import atomic_write_json
-    from palletjax.physics import parse_physics_settings, recorded_configs, recorded_engine
+    from palletjax.physics import (c_rule_record, parse_physics_settings, recorded_configs, recorded_engine,
+                                   relabel_history)
 
     overrides = json.loads(json.dumps(parse_physics_settings(args.physics)))  # as a record stores it: lists
     if overrides and args.add:
@@ -306,17 +306,13 @@ def relabel(args: argparse.Namespace) -> int:
             labellers[env_config, physics_config] = _make_labeller(args, env_config, physics_config)
         return labellers[env_config, physics_config]
 
-    def history_of(meta: dict) -> list:  # earlier relabel records (one dict before they became a list)
-        history = meta.get("relabel") or []
-        return history if isinstance(history, list) else [history]
-
     target = dataset.Dataset(args.out)  # first: a wrong --out is refused before any planning
     done = target.hashes()  # checks the output's shards; a rerun skips the shards already written
     wanted = {"from": os.path.abspath(args.data), "draws": args.draws, "add": args.add, "seed": args.seed,
               "pairs_per_call": args.pairs_per_call, "engine": args.engine, "physics": overrides}
     for entry in target.shards:
         # records before engines: MJX; before --physics: none changed
-        last = {"engine": "mjx", "physics": {}, **(history_of(entry.get("meta", {})) or [{}])[-1]}
+        last = {"engine": "mjx", "physics": {}, **(relabel_history(entry.get("meta", {})) or [{}])[-1]}
         if {name: last.get(name) for name in wanted} != wanted:
             raise ValueError(f"--out {args.out} holds shard {entry['file']} relabelled with "
                              f"{ {name: last.get(name) for name in wanted} }, not {wanted}: use another --out")
@@ -355,11 +351,11 @@ def relabel(args: argparse.Namespace) -> int:
                             "device": _devices(meta.get("device"), device)}
                            if args.add else {"engine": args.engine, "device": device})
                 # What C draws ran (physics.recorded_configs): pooled ones ran the recorded physics, as the stored.
-                c_rule = {"c_early_exit": physics_config.early_exit} if "c" in made_by["engine"].split("+") else {}
+                c_rule = c_rule_record(made_by["engine"], physics_config)
                 written += target.append(relabelled, env_config, {
                     **{name: value for name, value in meta.items() if name != "c_early_exit"},
                     "physics": dataclasses.asdict(physics_config), **made_by, **c_rule,
-                    "relabel": [*history_of(meta), info]})
+                    "relabel": [*relabel_history(meta), info]})
                 summary.append(dataset.summarize(relabelled))
     finally:
         for labeller in labellers.values():

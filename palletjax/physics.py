@@ -224,13 +224,28 @@ def parse_physics_settings(settings: list[str] | tuple[str, ...]) -> dict:
     return parsed
 
 
+def relabel_history(meta: dict) -> list[dict]:
+    """A shard's relabel records, oldest first (meta 'relabel': one dict before they became a list)."""
+    history = meta.get("relabel") or []
+    return history if isinstance(history, list) else [history]
+
+
 def recorded_engine(meta: dict) -> str:
     """The engine a shard's labels came from ('mjx', 'c', or 'mjx+c' for pooled draws): its meta's
     'engine', or for records from before engines were named the last replacing relabel's, else MJX."""
-    history = meta.get("relabel") or []
-    history = history if isinstance(history, list) else [history]  # one dict before they became a list
     return meta.get("engine") or next(
-        (record.get("engine", "mjx") for record in reversed(history) if not record.get("add")), "mjx")
+        (record.get("engine", "mjx") for record in reversed(relabel_history(meta)) if not record.get("add")), "mjx")
+
+
+def has_c_draws(engine: str) -> bool:
+    """Whether labels of `engine` ('mjx', 'c', 'mjx+c') hold C MuJoCo draws."""
+    return "c" in engine.split("+")
+
+
+def c_rule_record(engine: str, config: PhysicsConfig) -> dict:
+    """The meta a shard labelled by `engine` records of how its C draws ran ({} without C draws):
+    'c_early_exit', which `recorded_configs` reads back."""
+    return {"c_early_exit": config.early_exit} if has_c_draws(engine) else {}
 
 
 def recorded_configs(meta: dict, where: str, num_draws: int | None = None,
@@ -248,7 +263,7 @@ def recorded_configs(meta: dict, where: str, num_draws: int | None = None,
                          "(meta 'env', 'physics')")
     env = {k: as_tuples(v) for k, v in meta["env"].items()}
     physics = {**RAN_BEFORE_FIELD, **{k: as_tuples(v) for k, v in meta["physics"].items()}}
-    if "c" in recorded_engine(meta).split("+"):
+    if has_c_draws(recorded_engine(meta)):
         physics["early_exit"] = bool(meta.get("c_early_exit", False))
     physics.update({k: as_tuples(v) for k, v in (overrides or {}).items()})
     if num_draws is not None:
