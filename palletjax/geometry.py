@@ -8,6 +8,7 @@ static shapes, no gathers, and XLA fuses the chain into a few kernels.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -43,6 +44,9 @@ class PlacementFeatures(NamedTuple):
     com_inside: jax.Array | None  # bool, box centre strictly inside the support hull by the margin
     com_slack: jax.Array | None  # float32, inches: distance of the centre inside the hull (< 0 outside, 0 on its edge)
     geometric: jax.Array  # bool, inside the pallet and under the height limit
+    # float32, inches: the centre's distance inside the hull of the supported cells and of the stretches
+    # of the footprint's boundary where a neighbour stands at exactly the resting height (`with_ring`)
+    ring_slack: jax.Array | None = None
 
 
 def oriented_dims(dims: jax.Array, orientation: jax.Array) -> jax.Array:
@@ -57,7 +61,7 @@ def all_orientations(dims: jax.Array) -> jax.Array:
 
 
 def placement_features(
-    heightmap: jax.Array, dims: jax.Array, config: EnvConfig, with_com: bool = True
+    heightmap: jax.Array, dims: jax.Array, config: EnvConfig, with_com: bool = True, with_ring: bool = False
 ) -> PlacementFeatures:
     """Facts about placing a box of oriented `dims` (3,) int32 with its corner on every cell.
 
@@ -67,6 +71,7 @@ def placement_features(
       config: static sizes (L, W, H, K, com_margin).
       with_com: compute the centre-of-mass hull test (most of the cost); if False,
         `com_inside` and `com_slack` are None.
+      with_ring: compute `ring_slack` too (about as much again); else it is None.
     Returns:
       PlacementFeatures of (L, W) arrays; values where the box leaves the pallet are meaningless
       and masked out by `geometric`.
@@ -113,8 +118,10 @@ def placement_features(
     # must exceed the margin.
     centre_x = length.astype(jnp.float32) / 2.0
     centre_y = width.astype(jnp.float32) / 2.0
-    com_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32) if with_com else None
-    for a, b in HULL_DIRECTIONS if with_com else ():
+    com_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
+    ring_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
+    flush = _flush_contacts(heightmap, dims, resting, config) if with_ring else None
+    for a, b in HULL_DIRECTIONS if with_com or with_ring else ():
         reach = jnp.full((size_x, size_y), -jnp.inf, jnp.float32)
         for i in range(k):
             first, last = row_first[i : i + size_x], row_last[i : i + size_x]
@@ -122,11 +129,94 @@ def placement_features(
             value = a * (i + 0.5) + best_column
             reach = jnp.where(row_supported[i], jnp.maximum(reach, value), reach)
         com_slack = jnp.minimum(com_slack, hull_edge_slack(reach, a, b, centre_x, centre_y))
+        if with_ring:
+            ring_reach = jnp.maximum(reach, _flush_reach(flush, a, b, length, width))
+            ring_slack = jnp.minimum(ring_slack, hull_edge_slack(ring_reach, a, b, centre_x, centre_y))
     com_inside = com_slack > config.com_margin + 1e-6 if with_com else None
 
     geometric = geometric_feasible(resting, dims, config)
     summed = footprint_sum(heightmap, dims, config)
-    return PlacementFeatures(resting, support_count, corner_count, summed, com_inside, com_slack, geometric)
+    return PlacementFeatures(resting, support_count, corner_count, summed, com_inside,
+                             com_slack if with_com else None, geometric, ring_slack if with_ring else None)
+
+
+class _Flush(NamedTuple):
+    """Where a neighbour outside the footprint stands at exactly the resting height, per corner cell
+    (L, W) int32: on each side, the first and last footprint column (x sides) or row (y sides) whose
+    outside neighbour does (K and -1 where none does); and the 4 diagonal neighbours (bool)."""
+
+    near_x: tuple[jax.Array, jax.Array]  # side x = 0 (row x - 1): first, last column j in [0, w)
+    far_x: tuple[jax.Array, jax.Array]  # side x = l (row x + l)
+    near_y: tuple[jax.Array, jax.Array]  # side y = 0 (column y - 1): first, last row i in [0, l)
+    far_y: tuple[jax.Array, jax.Array]  # side y = w (column y + w)
+    corners: tuple[jax.Array, jax.Array, jax.Array, jax.Array]  # at (0, 0), (0, w), (l, 0), (l, w)
+
+
+def _flush_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array, config: EnvConfig) -> _Flush:
+    """The footprint's flush neighbours (`_Flush`) for oriented dims (3,) resting at `resting` (L, W).
+
+    A neighbour at exactly the resting height touches the box's edge: a placement shifted or turned by
+    the noise rests on it in part. Taller neighbours are walls and lower ones gaps: neither counts.
+    About 6K shifted views of the heightmap padded with -1 (no resting height) on every side.
+    """
+    size_x, size_y = config.pallet_length, config.pallet_width
+    k = config.max_footprint
+    length, width = dims[0], dims[1]
+    padded = jnp.pad(heightmap.astype(jnp.int32), ((1, k), (1, k)), constant_values=-1)  # cell (x, y) at [1+x, 1+y]
+    near_row, near_column = padded[:size_x], padded[:, :size_y]  # row x - 1 (L, W+K+1), column y - 1 (L+K+1, W)
+    far_row, far_column = padded[1 : 1 + size_x], padded[:, 1 : 1 + size_y]
+    for t in range(1, k + 1):  # row x + l and column y + w: traced offsets, so a select over the bound
+        far_row = jnp.where(t == length, padded[1 + t : 1 + t + size_x], far_row)
+        far_column = jnp.where(t == width, padded[:, 1 + t : 1 + t + size_y], far_column)
+
+    def side(line: jax.Array, along_x: bool, extent: jax.Array):
+        first = jnp.full((size_x, size_y), k, jnp.int32)
+        last = jnp.full((size_x, size_y), -1, jnp.int32)
+        for t in range(k):
+            view = line[1 + t : 1 + t + size_x] if along_x else line[:, 1 + t : 1 + t + size_y]
+            flush = (t < extent) & (view == resting)
+            first = jnp.where(flush & (first == k), t, first)
+            last = jnp.where(flush, t, last)
+        return first, last
+
+    def corner(line: jax.Array, offset: jax.Array) -> jax.Array:  # the row's cell at column y + offset, 1..K
+        view = line[:, 2 : 2 + size_y]
+        for t in range(2, k + 1):
+            view = jnp.where(t == offset, line[:, 1 + t : 1 + t + size_y], view)
+        return view == resting
+
+    return _Flush(
+        near_x=side(near_row, False, width),
+        far_x=side(far_row, False, width),
+        near_y=side(near_column, True, length),
+        far_y=side(far_column, True, length),
+        corners=(near_row[:, :size_y] == resting, corner(near_row, width),
+                 far_row[:, :size_y] == resting, corner(far_row, width)),
+    )
+
+
+def _flush_reach(flush: _Flush, a: int, b: int, length: jax.Array, width: jax.Array) -> jax.Array:
+    """(L, W) float32: the max of a x + b y over the flush stretches of the footprint's boundary and its
+    flush corners, less (|a| + |b|) / 2: the reach `hull_edge_slack` takes (its unit cells' convention)."""
+    half_a, half_b = 0.5 * abs(a), 0.5 * abs(b)
+    l, w = length.astype(jnp.float32), width.astype(jnp.float32)
+
+    def stretch(span: tuple[jax.Array, jax.Array], coefficient: int) -> jax.Array:
+        # max over the touching unit stretches [t, t+1] of coefficient * y (or x): at the far end of the
+        # last one (coefficient > 0) or the near end of the first one
+        first, last = span
+        end = (last + 1) if coefficient > 0 else first
+        return jnp.where(last >= 0, coefficient * end.astype(jnp.float32), -jnp.inf)
+
+    values = [
+        stretch(flush.near_x, b) - half_a - half_b,  # x = 0, y over the stretch
+        a * l + stretch(flush.far_x, b) - half_a - half_b,
+        stretch(flush.near_y, a) - half_a - half_b,  # y = 0, x over the stretch
+        b * w + stretch(flush.far_y, a) - half_a - half_b,
+    ]
+    for touches, (px, py) in zip(flush.corners, ((0.0, 0.0), (0.0, w), (l, 0.0), (l, w))):
+        values.append(jnp.where(touches, a * px + b * py - half_a - half_b, -jnp.inf))
+    return functools.reduce(jnp.maximum, values)
 
 
 def _pad(heightmap: jax.Array, config: EnvConfig) -> jax.Array:
