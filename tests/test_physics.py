@@ -411,6 +411,23 @@ def test_heavy_box_on_the_overhang_of_a_balanced_light_box_topples_it():
     assert quiet_verdicts(balanced, CUBE_DIMS, 0.1, overhang) == (True, True)
 
 
+def test_a_box_past_its_support_flush_with_a_neighbour_stands_only_where_the_noise_sets_it_on_it():
+    # Cube towers on x 0..5 and 10..15 (y 5..10); a cube on (4, 5) rests on the first by 2 in, its centre
+    # x = 7 is 1 in past that tower's edge (x = 6), and its far side x = 10 is flush with the second tower.
+    # Shifted 0.1 in towards it (the noise's 2 sigma), it rests on the second tower's edge too: it stands;
+    # shifted away, it tips off the first. The support hull says it falls; the hull widened by the flush
+    # neighbour (`ring_slack`, a mask input plane) is the whole footprint: the noise decides.
+    flush = build((CUBE, 0, 5, TOWER_MASS), (CUBE, 10, 5, TOWER_MASS))
+    cell = (4, 5)
+    features = geometry.placement_features(flush.heightmap, jnp.asarray(CUBE_DIMS), ENV, with_ring=True)
+    assert int(features.resting_height[cell]) == 6
+    assert float(features.com_slack[cell]) == pytest.approx(-1.0)
+    assert float(features.ring_slack[cell]) == pytest.approx(3.0)
+    noise = Noise(np.array([[0.1, -0.1]]), np.zeros((1, 2)), np.zeros((1, 2)))
+    np.testing.assert_array_equal(c_stable(flush, CUBE_DIMS, BRICK_MASS, [cell], noise), [[True, False]])
+    np.testing.assert_array_equal(mjx_stable(flush, CUBE_DIMS, BRICK_MASS, [cell], noise), [[True, False]])
+
+
 # -- labels ----------------------------------------------------------------------------------------
 
 
