@@ -47,6 +47,9 @@ class PlacementFeatures(NamedTuple):
     # float32, inches: the centre's distance inside the hull of the supported cells and of the stretches
     # of the footprint's boundary where a neighbour stands at exactly the resting height (`with_ring`)
     ring_slack: jax.Array | None = None
+    # the same with the stretches where a neighbour stands at or above the resting height (`with_wall`):
+    # a taller neighbour is a wall that the box's far side, tipping away from its support, runs into
+    wall_slack: jax.Array | None = None
 
 
 def oriented_dims(dims: jax.Array, orientation: jax.Array) -> jax.Array:
@@ -61,7 +64,8 @@ def all_orientations(dims: jax.Array) -> jax.Array:
 
 
 def placement_features(
-    heightmap: jax.Array, dims: jax.Array, config: EnvConfig, with_com: bool = True, with_ring: bool = False
+    heightmap: jax.Array, dims: jax.Array, config: EnvConfig, with_com: bool = True, with_ring: bool = False,
+    with_wall: bool = False,
 ) -> PlacementFeatures:
     """Facts about placing a box of oriented `dims` (3,) int32 with its corner on every cell.
 
@@ -72,6 +76,7 @@ def placement_features(
       with_com: compute the centre-of-mass hull test (most of the cost); if False,
         `com_inside` and `com_slack` are None.
       with_ring: compute `ring_slack` too (about as much again); else it is None.
+      with_wall: compute `wall_slack` too (as much again); else it is None.
     Returns:
       PlacementFeatures of (L, W) arrays; values where the box leaves the pallet are meaningless
       and masked out by `geometric`.
@@ -120,8 +125,10 @@ def placement_features(
     centre_y = width.astype(jnp.float32) / 2.0
     com_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
     ring_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
-    flush = _flush_contacts(heightmap, dims, resting, config) if with_ring else None
-    for a, b in HULL_DIRECTIONS if with_com or with_ring else ():
+    wall_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
+    flush = _boundary_contacts(heightmap, dims, resting, config, walls=False) if with_ring else None
+    walled = _boundary_contacts(heightmap, dims, resting, config, walls=True) if with_wall else None
+    for a, b in HULL_DIRECTIONS if with_com or with_ring or with_wall else ():
         reach = jnp.full((size_x, size_y), -jnp.inf, jnp.float32)
         for i in range(k):
             first, last = row_first[i : i + size_x], row_last[i : i + size_x]
@@ -130,20 +137,24 @@ def placement_features(
             reach = jnp.where(row_supported[i], jnp.maximum(reach, value), reach)
         com_slack = jnp.minimum(com_slack, hull_edge_slack(reach, a, b, centre_x, centre_y))
         if with_ring:
-            ring_reach = jnp.maximum(reach, _flush_reach(flush, a, b, length, width))
+            ring_reach = jnp.maximum(reach, _contact_reach(flush, a, b, length, width))
             ring_slack = jnp.minimum(ring_slack, hull_edge_slack(ring_reach, a, b, centre_x, centre_y))
+        if with_wall:
+            wall_reach = jnp.maximum(reach, _contact_reach(walled, a, b, length, width))
+            wall_slack = jnp.minimum(wall_slack, hull_edge_slack(wall_reach, a, b, centre_x, centre_y))
     com_inside = com_slack > config.com_margin + 1e-6 if with_com else None
 
     geometric = geometric_feasible(resting, dims, config)
     summed = footprint_sum(heightmap, dims, config)
     return PlacementFeatures(resting, support_count, corner_count, summed, com_inside,
-                             com_slack if with_com else None, geometric, ring_slack if with_ring else None)
+                             com_slack if with_com else None, geometric, ring_slack if with_ring else None,
+                             wall_slack if with_wall else None)
 
 
-class _Flush(NamedTuple):
-    """Where a neighbour outside the footprint stands at exactly the resting height, per corner cell
-    (L, W) int32: on each side, the first and last footprint column (x sides) or row (y sides) whose
-    outside neighbour does (K and -1 where none does); and the 4 diagonal neighbours (bool)."""
+class _Contacts(NamedTuple):
+    """Where a neighbour outside the footprint stands at the resting height (or, for walls, at or above
+    it), per corner cell (L, W) int32: on each side, the first and last footprint column (x sides) or
+    row (y sides) whose outside neighbour does (K and -1 where none does); the 4 diagonal ones (bool)."""
 
     near_x: tuple[jax.Array, jax.Array]  # side x = 0 (row x - 1): first, last column j in [0, w)
     far_x: tuple[jax.Array, jax.Array]  # side x = l (row x + l)
@@ -152,12 +163,15 @@ class _Flush(NamedTuple):
     corners: tuple[jax.Array, jax.Array, jax.Array, jax.Array]  # at (0, 0), (0, w), (l, 0), (l, w)
 
 
-def _flush_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array, config: EnvConfig) -> _Flush:
-    """The footprint's flush neighbours (`_Flush`) for oriented dims (3,) resting at `resting` (L, W).
+def _boundary_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array, config: EnvConfig,
+                       walls: bool) -> _Contacts:
+    """The footprint's flush neighbours (`_Contacts`) for oriented dims (3,) resting at `resting` (L, W),
+    and with `walls` its taller ones too.
 
     A neighbour at exactly the resting height touches the box's edge: a placement shifted or turned by
-    the noise rests on it in part. Taller neighbours are walls and lower ones gaps: neither counts.
-    About 6K shifted views of the heightmap padded with -1 (no resting height) on every side.
+    the noise rests on it in part. A taller one is a wall: the box's far side, tipping away from its
+    support, runs into it. Lower ones are gaps. About 6K shifted views of the heightmap padded with -1
+    (below every resting height) on every side.
     """
     size_x, size_y = config.pallet_length, config.pallet_width
     k = config.max_footprint
@@ -169,35 +183,39 @@ def _flush_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array, c
         far_row = jnp.where(t == length, padded[1 + t : 1 + t + size_x], far_row)
         far_column = jnp.where(t == width, padded[:, 1 + t : 1 + t + size_y], far_column)
 
+    def touches(view: jax.Array) -> jax.Array:
+        return (view >= resting) if walls else (view == resting)
+
     def side(line: jax.Array, along_x: bool, extent: jax.Array):
         first = jnp.full((size_x, size_y), k, jnp.int32)
         last = jnp.full((size_x, size_y), -1, jnp.int32)
         for t in range(k):
             view = line[1 + t : 1 + t + size_x] if along_x else line[:, 1 + t : 1 + t + size_y]
-            flush = (t < extent) & (view == resting)
-            first = jnp.where(flush & (first == k), t, first)
-            last = jnp.where(flush, t, last)
+            touching = (t < extent) & touches(view)
+            first = jnp.where(touching & (first == k), t, first)
+            last = jnp.where(touching, t, last)
         return first, last
 
     def corner(line: jax.Array, offset: jax.Array) -> jax.Array:  # the row's cell at column y + offset, 1..K
         view = line[:, 2 : 2 + size_y]
         for t in range(2, k + 1):
             view = jnp.where(t == offset, line[:, 1 + t : 1 + t + size_y], view)
-        return view == resting
+        return touches(view)
 
-    return _Flush(
+    return _Contacts(
         near_x=side(near_row, False, width),
         far_x=side(far_row, False, width),
         near_y=side(near_column, True, length),
         far_y=side(far_column, True, length),
-        corners=(near_row[:, :size_y] == resting, corner(near_row, width),
-                 far_row[:, :size_y] == resting, corner(far_row, width)),
+        corners=(touches(near_row[:, :size_y]), corner(near_row, width),
+                 touches(far_row[:, :size_y]), corner(far_row, width)),
     )
 
 
-def _flush_reach(flush: _Flush, a: int, b: int, length: jax.Array, width: jax.Array) -> jax.Array:
-    """(L, W) float32: the max of a x + b y over the flush stretches of the footprint's boundary and its
-    flush corners, less (|a| + |b|) / 2: the reach `hull_edge_slack` takes (its unit cells' convention)."""
+def _contact_reach(contacts: _Contacts, a: int, b: int, length: jax.Array, width: jax.Array) -> jax.Array:
+    """(L, W) float32: the max of a x + b y over the touching stretches of the footprint's boundary and
+    its touching corners, less (|a| + |b|) / 2: the reach `hull_edge_slack` takes (its unit cells'
+    convention)."""
     half_a, half_b = 0.5 * abs(a), 0.5 * abs(b)
     l, w = length.astype(jnp.float32), width.astype(jnp.float32)
 
@@ -209,12 +227,12 @@ def _flush_reach(flush: _Flush, a: int, b: int, length: jax.Array, width: jax.Ar
         return jnp.where(last >= 0, coefficient * end.astype(jnp.float32), -jnp.inf)
 
     values = [
-        stretch(flush.near_x, b) - half_a - half_b,  # x = 0, y over the stretch
-        a * l + stretch(flush.far_x, b) - half_a - half_b,
-        stretch(flush.near_y, a) - half_a - half_b,  # y = 0, x over the stretch
-        b * w + stretch(flush.far_y, a) - half_a - half_b,
+        stretch(contacts.near_x, b) - half_a - half_b,  # x = 0, y over the stretch
+        a * l + stretch(contacts.far_x, b) - half_a - half_b,
+        stretch(contacts.near_y, a) - half_a - half_b,  # y = 0, x over the stretch
+        b * w + stretch(contacts.far_y, a) - half_a - half_b,
     ]
-    for touches, (px, py) in zip(flush.corners, ((0.0, 0.0), (0.0, w), (l, 0.0), (l, w))):
+    for touches, (px, py) in zip(contacts.corners, ((0.0, 0.0), (0.0, w), (l, 0.0), (l, w))):
         values.append(jnp.where(touches, a * px + b * py - half_a - half_b, -jnp.inf))
     return functools.reduce(jnp.maximum, values)
 

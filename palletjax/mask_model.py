@@ -11,7 +11,8 @@ w / W, h / H broadcast over the grid. `extra_inputs` adds planes the geometry de
 (heightmap, box), per corner cell (`EXTRA_INPUTS`): the supported fraction of the base, the centre's
 signed distance inside the support hull, the resting height, and the centre's distance inside the
 hull widened by the footprint edges flush with a neighbour at the resting height (`ring_slack`: the
-noise puts a box flush with such a neighbour partly on it); they cost one `placement_features`
+noise puts a box flush with such a neighbour partly on it), and that hull widened by taller
+neighbours too (`wall_slack`: a wall stops a box tipping into it); they cost one `placement_features`
 pass per mask and are measured against the 4 planes in the mask experiment. `MASS_INPUTS` add the
 boxes' masses, which no plane above holds though the labels depend on them: the box's mass, and the
 mass of the box topping each cell (`MassInputs`, from the state's placed boxes). `STATE_INPUTS` add
@@ -56,6 +57,9 @@ EXTRA_INPUTS = {
     "ring_slack": "the centre's distance inside the hull of the supported cells and of the footprint's edges "
                   "where a neighbour stands at exactly the resting height (a box the noise shifts or turns "
                   "onto it rests on it in part), in, clipped to +-SLACK_SCALE, / SLACK_SCALE",
+    "wall_slack": "the same with the footprint's edges where a neighbour stands at or above the resting height "
+                  "(a taller one is a wall the box's far side runs into as it tips), in, clipped and scaled "
+                  "as ring_slack",
 }
 SLACK_SCALE = 4.0  # in
 # Input planes of the boxes' masses, which the geometry cannot give: the labels are physics at each
@@ -291,12 +295,14 @@ class MaskModel:
         box = box.astype(jnp.int32)
         features = geometry.placement_features(heightmap.astype(jnp.int32), box, config.geometry_config(),
                                                with_com="slack" in config.extra_inputs,
-                                               with_ring="ring_slack" in config.extra_inputs)
+                                               with_ring="ring_slack" in config.extra_inputs,
+                                               with_wall="wall_slack" in config.extra_inputs)
         area = (box[0] * box[1]).astype(jnp.float32)
         planes = {
             "support": lambda: features.support_count.astype(jnp.float32) / jnp.maximum(area, 1.0),
             "slack": lambda: jnp.clip(features.com_slack, -SLACK_SCALE, SLACK_SCALE) / SLACK_SCALE,
             "ring_slack": lambda: jnp.clip(features.ring_slack, -SLACK_SCALE, SLACK_SCALE) / SLACK_SCALE,
+            "wall_slack": lambda: jnp.clip(features.wall_slack, -SLACK_SCALE, SLACK_SCALE) / SLACK_SCALE,
             "resting": lambda: features.resting_height.astype(jnp.float32) / config.height_limit,
         }
         stacked = jnp.stack([planes[name]() for name in config.geometry_inputs], axis=-1)

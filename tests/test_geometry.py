@@ -398,25 +398,25 @@ def test_placed_slacks_are_the_com_slack_each_box_was_placed_with():
 
 @functools.partial(jax.jit, static_argnums=2)
 def _ring_features(heightmap, dims, config):
-    return geometry.placement_features(heightmap, dims, config, with_ring=True)
+    return geometry.placement_features(heightmap, dims, config, with_ring=True, with_wall=True)
 
 
-def ring_slack(heightmap, x, y, dims=BOX, config=PAPER_CONFIG) -> tuple[float, float]:
-    """(com_slack, ring_slack) at corner cell (x, y)."""
+def ring_slack(heightmap, x, y, dims=BOX, config=PAPER_CONFIG) -> tuple[float, float, float]:
+    """(com_slack, ring_slack, wall_slack) at corner cell (x, y)."""
     features = _ring_features(jnp.asarray(heightmap, jnp.int32), jnp.asarray(dims, jnp.int32), config)
-    return float(features.com_slack[x, y]), float(features.ring_slack[x, y])
+    return float(features.com_slack[x, y]), float(features.ring_slack[x, y]), float(features.wall_slack[x, y])
 
 
 @pytest.mark.parametrize(
-    "neighbour, com, ring",
+    "neighbour, com, ring, wall",
     [
-        (6, -1.0, 4.0),  # flush at 6: the hull is the whole footprint [0, 10] x [0, 8], centre 4 in from y = 0, 8
-        (7, -1.0, -1.0),  # a wall 1 in taller: not a support
-        (5, -1.0, -1.0),  # a ledge 1 in lower: a gap
-        (None, -1.0, -1.0),  # nothing beside the footprint
+        (6, -1.0, 4.0, 4.0),  # flush at 6: the hull is the whole footprint [0, 10] x [0, 8], 4 in from y = 0, 8
+        (7, -1.0, -1.0, 4.0),  # a wall 1 in taller: not a support, but a wall
+        (5, -1.0, -1.0, -1.0),  # a ledge 1 in lower: a gap
+        (None, -1.0, -1.0, -1.0),  # nothing beside the footprint
     ],
 )
-def test_ring_slack_counts_a_neighbour_at_the_resting_height(neighbour, com, ring):
+def test_ring_slack_counts_a_neighbour_at_the_resting_height(neighbour, com, ring, wall):
     # The 10 x 8 box with its corner on (5, 5): footprint x 5..14, y 5..12, centre (10, 9). A tower 6 high
     # under its first 3 columns (y 5..7, support edge at y = 8: the centre 1 in past it); beside the
     # footprint's far side, column y = 13 over x 5..14, a neighbour of the given height.
@@ -424,11 +424,11 @@ def test_ring_slack_counts_a_neighbour_at_the_resting_height(neighbour, com, rin
     heightmap[5:15, 5:8] = 6
     if neighbour is not None:
         heightmap[5:15, 13:16] = neighbour
-    assert ring_slack(heightmap, 5, 5) == pytest.approx((com, ring), abs=1e-6)
-    # the ring plane leaves com_slack as it was, and without with_ring it is None
+    assert ring_slack(heightmap, 5, 5) == pytest.approx((com, ring, wall), abs=1e-6)
+    # the ring planes leave com_slack as it was, and without with_ring and with_wall they are None
     assert facts(heightmap, 5, 5)["com_slack"] == pytest.approx(com)
     plain = geometry.placement_features(jnp.asarray(heightmap, jnp.int32), jnp.asarray(BOX, jnp.int32), PAPER_CONFIG)
-    assert plain.ring_slack is None
+    assert plain.ring_slack is None and plain.wall_slack is None
 
 
 def test_ring_slack_takes_a_flush_diagonal_neighbour_as_the_corner_point():
@@ -438,15 +438,16 @@ def test_ring_slack_takes_a_flush_diagonal_neighbour_as_the_corner_point():
     heightmap = empty()
     heightmap[5:15, 5:8] = 6
     heightmap[15, 13] = 6
-    assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, 3.0 / np.sqrt(5.0)), abs=1e-6)
+    assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, 3.0 / np.sqrt(5.0), 3.0 / np.sqrt(5.0)), abs=1e-6)
     heightmap[15, 13] = 0
-    heightmap[4, 13] = 6  # the near-x far-y corner instead: (0, 8); edge (10, 3)-(0, 8), normal (1, 2)
-    assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, (10 + 6 - (5 + 8)) / np.sqrt(5.0)), abs=1e-6)
+    heightmap[4, 13] = 9  # a taller one at the near-x far-y corner instead: (0, 8); edge (10, 3)-(0, 8), normal (1, 2)
+    assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, -1.0, (10 + 6 - (5 + 8)) / np.sqrt(5.0)), abs=1e-6)
 
 
-def _reference_ring_slack(heightmap: np.ndarray, dims, x: int, y: int) -> float:
-    """NumPy: the 16-normal polygon of the supported unit cells' corners, the flush stretches of the
-    footprint's boundary and its flush diagonal corners, the centre's least slack in it."""
+def _reference_ring_slack(heightmap: np.ndarray, dims, x: int, y: int, walls: bool) -> float:
+    """NumPy: the 16-normal polygon of the supported unit cells' corners, the flush (with `walls`: flush
+    or taller) stretches of the footprint's boundary and such diagonal corners, the centre's least
+    slack in it."""
     length, width = int(dims[0]), int(dims[1])
     size_x, size_y = heightmap.shape
     rest = heightmap[x : x + length, y : y + width].max()
@@ -454,7 +455,8 @@ def _reference_ring_slack(heightmap: np.ndarray, dims, x: int, y: int) -> float:
               for di in (0, 1) for dj in (0, 1)]
 
     def flush(cx, cy):
-        return 0 <= cx < size_x and 0 <= cy < size_y and heightmap[cx, cy] == rest
+        inside = 0 <= cx < size_x and 0 <= cy < size_y
+        return inside and (heightmap[cx, cy] >= rest if walls else heightmap[cx, cy] == rest)
 
     for j in range(width):
         points += [(0, j), (0, j + 1)] if flush(x - 1, y + j) else []
@@ -474,7 +476,7 @@ def test_ring_slack_equals_brute_force_on_random_stacks_of_equal_heights():
     # Boxes all 3 high dropped at random: many neighbours share a resting height, on every side and at
     # the pallet's edges (where nothing is flush); random footprints up to the bound K = 10.
     rng = np.random.default_rng(0)
-    widened = 0
+    widened = walled = 0
     for _ in range(4):
         heightmap = np.zeros((25, 25), np.int64)
         for _ in range(30):
@@ -484,9 +486,12 @@ def test_ring_slack_equals_brute_force_on_random_stacks_of_equal_heights():
         dims = np.array([rng.integers(1, 11), rng.integers(1, 11), 3])
         features = _ring_features(jnp.asarray(heightmap, jnp.int32), jnp.asarray(dims, jnp.int32), PAPER_CONFIG)
         ring, com = np.asarray(features.ring_slack), np.asarray(features.com_slack)
+        wall = np.asarray(features.wall_slack)
         for x in range(26 - dims[0]):
             for y in range(26 - dims[1]):
-                assert ring[x, y] == pytest.approx(_reference_ring_slack(heightmap, dims, x, y), abs=1e-5), (dims, x, y)
-                assert ring[x, y] >= com[x, y] - 1e-6  # the widened hull holds the support hull
+                assert ring[x, y] == pytest.approx(_reference_ring_slack(heightmap, dims, x, y, False), abs=1e-5)
+                assert wall[x, y] == pytest.approx(_reference_ring_slack(heightmap, dims, x, y, True), abs=1e-5)
+                assert wall[x, y] >= ring[x, y] - 1e-6 and ring[x, y] >= com[x, y] - 1e-6  # nested hulls
                 widened += ring[x, y] > com[x, y] + 1e-6
-    assert widened > 50  # the draw exercises the flush neighbours
+                walled += wall[x, y] > ring[x, y] + 1e-6
+    assert widened > 50 and walled > 50  # the draw exercises flush and taller neighbours

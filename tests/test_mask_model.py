@@ -116,13 +116,18 @@ def test_ring_slack_plane_on_a_hand_built_scene():
     # The 2 x 2 tower 3 high in the corner of a 6 x 5 pallet, the 4 x 2 x 1 box on (0, 0): its centre x = 2
     # on the tower's edge (slack 0). A neighbour 3 high on x = 4, y 0..1, flush with the box's far end,
     # widens the hull to the whole footprint [0, 4] x [0, 2]: 1 in from the y sides, 1 / SLACK_SCALE.
-    config = MaskModelConfig(6, 5, 10, features=(8, 8), extra_inputs=("slack", "ring_slack"), max_footprint=4)
-    heightmap = np.zeros((2, 6, 5), np.int32)
+    # A wall (4 high) there instead widens wall_slack's hull alone.
+    config = MaskModelConfig(6, 5, 10, features=(8, 8), extra_inputs=("slack", "ring_slack", "wall_slack"),
+                             max_footprint=4)
+    heightmap = np.zeros((3, 6, 5), np.int32)
     heightmap[:, :2, :2] = 3
     heightmap[1, 4, :2] = 3
-    planes = np.asarray(MaskModel(config).inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 1]] * 2)))
-    np.testing.assert_allclose(planes[0, 0, 0, 4:], [0.0, 0.0], atol=1e-6)  # no neighbour: the two agree
-    np.testing.assert_allclose(planes[1, 0, 0, 4:], [0.0, 1.0 / mask_model.SLACK_SCALE], atol=1e-6)
+    heightmap[2, 4, :2] = 4
+    planes = np.asarray(MaskModel(config).inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 1]] * 3)))
+    one = 1.0 / mask_model.SLACK_SCALE
+    np.testing.assert_allclose(planes[0, 0, 0, 4:], [0.0, 0.0, 0.0], atol=1e-6)  # no neighbour: all agree
+    np.testing.assert_allclose(planes[1, 0, 0, 4:], [0.0, one, one], atol=1e-6)
+    np.testing.assert_allclose(planes[2, 0, 0, 4:], [0.0, 0.0, one], atol=1e-6)
     assert np.all(planes[:, 3:, :, 4:] == 0.0)  # off the pallet
 
 
@@ -765,7 +770,8 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert len(json.load(open(os.path.join(run, "metrics.json")))["history"]) == 2
     assert main(["train-mask", "--data", data, "--out", run, "--lr", "0"]) == 2
     assert main([*argv[:4], str(tmp_path / "other"), "--extra-inputs", "height"]) == 2
-    assert ("extra_inputs must be distinct names from ['resting', 'ring_slack', 'slack', 'support', 'box_mass', 'top_mass', "
+    assert ("extra_inputs must be distinct names from ['resting', 'ring_slack', 'slack', 'support', 'wall_slack', 'box_mass', "
+            "'top_mass', "
             "'top_slack']") in capsys.readouterr().err
     extra_run = str(tmp_path / "run_extra")
     assert main([*argv[:4], extra_run, *argv[5:], "--extra-inputs", "support", "slack", "--augment",
