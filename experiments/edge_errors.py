@@ -10,9 +10,11 @@ errors an oracle that knew every cell's probability is expected to make, from th
 of a `mask_iou.py` report of the same samples (`--oracle-from`, its `errors_by_label_count`, under
 the label-noise fit). Each group's errors are also counted as false-stable ones (predicted stable,
 physically unstable), as those on cells the labeller decided without simulating, and as those on
-cells whose centre lies outside its support hull but inside that hull widened by the footprint's
+cells whose centre is not inside its support hull but is inside that hull widened by the footprint's
 edges flush with a neighbour at the resting height (`flush_held`: the noise sets the box partly on
-that neighbour; `geometry.placement_features`' ring_slack). Samples whose
+that neighbour; `geometry.placement_features`' ring_slack), or, not inside that one either, inside
+the hull widened by the edges with a neighbour at or above the resting height (`wall_held`: a wall
+the box runs into as it tips; wall_slack). Samples whose
 input the `--exclude-seen` folders hold are dropped, as `mask_iou.py` drops them, so the totals
 match its report.
 
@@ -81,8 +83,9 @@ def main(argv: list[str] | None = None) -> int:
     stable_count = np.rint(samples.probability * draws[0]).astype(int)
     knife = mask_iou.on_knife_edge(stable_count, draws[0])
     edge = cells & (np.abs(planes["com_slack"]) < settle_time.EDGE_TOLERANCE)
-    flush_held = cells & (planes["com_slack"] <= -settle_time.EDGE_TOLERANCE) & (
-        planes["ring_slack"] >= settle_time.EDGE_TOLERANCE)
+    tolerance = settle_time.EDGE_TOLERANCE
+    held = {"flush_held": cells & (planes["com_slack"] < tolerance) & (planes["ring_slack"] >= tolerance),
+            "wall_held": cells & (planes["ring_slack"] < tolerance) & (planes["wall_slack"] >= tolerance)}
     masks = {"com": planes["com"]}
     for run in args.run:
         model, params, _ = mask_model.load_trained(run)
@@ -104,14 +107,16 @@ def main(argv: list[str] | None = None) -> int:
                 "false_stable": {name: int((mask & ~truth & chosen).sum()) for name, mask in masks.items()},
                 "unsimulated": {name: int(((mask != truth) & chosen & ~samples.simulated).sum())
                                 for name, mask in masks.items()},
-                "flush_held": {"cells": int((chosen & flush_held).sum()),
-                               "errors": {name: int(((mask != truth) & chosen & flush_held).sum())
-                                          for name, mask in masks.items()}}}
+                **{kind: {"cells": int((chosen & where).sum()),
+                          "errors": {name: int(((mask != truth) & chosen & where).sum()) for name, mask in masks.items()},
+                          "false_stable": {name: int((mask & ~truth & chosen & where).sum())
+                                           for name, mask in masks.items()}}
+                   for kind, where in held.items()}}
     out = {"data": [os.path.abspath(folder) for folder in args.data], "samples": len(samples),
            "excluded_as_seen": dropped, "runs": [os.path.abspath(run) for run in args.run],
            "oracle_from": os.path.abspath(args.oracle_from), "draws": draws[0], "feasible_cells": int(cells.sum()),
            "simulated_cells": int((cells & samples.simulated).sum()),
-           "centre_on_hull_edge_cells": int(edge.sum()), "flush_held_cells": int(flush_held.sum()), "table": table}
+           "centre_on_hull_edge_cells": int(edge.sum()), **{f"{kind}_cells": int(where.sum()) for kind, where in held.items()}, "table": table}
     atomic_write_json(args.out, out)
     print(f"{len(samples)} samples, {int(cells.sum())} feasible cells, {int(edge.sum())} with the centre on the hull's edge")
     for group, row in table.items():
@@ -119,9 +124,9 @@ def main(argv: list[str] | None = None) -> int:
                            for name, count in row["errors"].items())
         oracle = "" if row["oracle_errors"] is None else f"oracle {row['oracle_errors']:8.1f}  "
         print(f"{group:32s} cells {row['cells']:7d}  {oracle}{errors}")
-        flush = row["flush_held"]
-        print(f"{'  of them flush-held':32s} cells {flush['cells']:7d}  "
-              + ", ".join(f"{name} {count}" for name, count in flush["errors"].items()))
+        for kind in held:
+            print(f"{'  of them ' + kind.replace('_', '-'):32s} cells {row[kind]['cells']:7d}  "
+                  + ", ".join(f"{name} {count}" for name, count in row[kind]["errors"].items()))
     print(f"written to {args.out}")
     return 0
 

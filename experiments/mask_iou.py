@@ -61,8 +61,9 @@ def on_knife_edge(stable_count, draws) -> np.ndarray:
 def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: int = 512) -> dict[str, np.ndarray]:
     """(M, L, W) planes of each sample's (heightmap, oriented box) from one `placement_features` pass:
     the support-rule and CoM masks (bool), the centre's distance inside its support hull
-    ("com_slack", float32 in; 0 exactly on its edge) and inside that hull widened by the footprint's
-    edges flush with a neighbour at the resting height ("ring_slack")."""
+    ("com_slack", float32 in; 0 exactly on its edge), inside that hull widened by the footprint's
+    edges flush with a neighbour at the resting height ("ring_slack"), and by those with a neighbour
+    at or above it ("wall_slack")."""
     length, width = samples.grid
     dims_bound = int(max(samples.box_dims.max(), 1))
     # Only the grid, H and the footprint bound K matter to the geometry functions.
@@ -70,12 +71,12 @@ def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: in
                        box_sizes=((dims_bound, 1, 1),), box_counts=(1,))
 
     def one(heightmap, dims):
-        features = geometry.placement_features(heightmap, dims, config, with_ring=True)
+        features = geometry.placement_features(heightmap, dims, config, with_ring=True, with_wall=True)
         return (geometry.support_rule(features, dims), features.com_inside & features.geometric,
-                features.com_slack, features.ring_slack)
+                features.com_slack, features.ring_slack, features.wall_slack)
 
     planes = jax.jit(jax.vmap(one))
-    parts = {"support": [], "com": [], "com_slack": [], "ring_slack": []}
+    parts = {"support": [], "com": [], "com_slack": [], "ring_slack": [], "wall_slack": []}
     for begin in range(0, len(samples), batch_size):
         index = np.minimum(np.arange(begin, begin + batch_size), len(samples) - 1)
         keep = min(batch_size, len(samples) - begin)

@@ -842,31 +842,36 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert expected > 0 and sum(group["unsimulated"]["com"] for group in groups) == expected
     assert all(0 <= group[part][name] <= group["errors"][name]
                for group in groups for part in ("false_stable", "unsimulated") for name in group["errors"])
-    # Flush-held cells (outside the support hull, inside the one widened by flush neighbours): these
-    # scenes have none, so a scene that has. Blocks 2 high on x 0..2, y 0..2 and y 5..7: the 2 x 3 box
-    # on (0, 2) rests on the first by one column (centre 0.5 in past it), its far side flush with the second.
-    flush = scenes.take([3])
+    # Flush-held cells (not inside the support hull, inside the one widened by flush neighbours) and
+    # wall-held ones (by taller neighbours): these scenes have none, so two scenes that have. Blocks
+    # 2 high on x 0..2, y 0..2 and y 5..7: the 2 x 3 box on (0, 2) rests on the first by one column
+    # (centre 0.5 in past it), its far side flush with the second; in the second scene that one is 3 high.
+    flush = scenes.take([3, 3])
     assert flush.box_dims[0].tolist() == [2, 3, 2]
-    heightmap = np.zeros((1, 8, 8), np.int32)
-    heightmap[0, :3, :3] = heightmap[0, :3, 5:] = 2
-    features = geometry.placement_features(jnp.asarray(heightmap[0]), jnp.asarray(flush.box_dims[0]), SCENE_CONFIG)
-    geometric = np.asarray(features.geometric)[None]
-    flush = flush.replace(heightmap=heightmap, geometric=geometric, simulated=geometric, probability=np.asarray(
-        geometry.support_rule(features, jnp.asarray(flush.box_dims[0])), np.float32)[None])
+    heightmap = np.zeros((2, 8, 8), np.int32)
+    heightmap[:, :3, :3] = heightmap[:, :3, 5:] = 2
+    heightmap[1, :3, 5:] = 3
+    features = [geometry.placement_features(jnp.asarray(h), jnp.asarray(flush.box_dims[0]), SCENE_CONFIG)
+                for h in heightmap]
+    geometric = np.stack([np.asarray(f.geometric) for f in features])
+    flush = flush.replace(heightmap=heightmap, geometric=geometric, simulated=geometric, episode=np.arange(2),
+                          probability=np.stack([np.asarray(geometry.support_rule(f, jnp.asarray(flush.box_dims[0])),
+                                                           np.float32) for f in features]))
     flush_data, flush_out = str(tmp_path / "flush"), str(tmp_path / "flush_edge.json")
     dataset.Dataset(flush_data).append(flush, SCENE_CONFIG)
     assert edge_errors.main(["--data", flush_data, "--run", run, "--oracle-from", out, "--out", flush_out]) == 0
     report = json.load(open(flush_out))
     planes = mask_iou.placement_planes(flush, 8)
-    held = geometric & (planes["com_slack"] <= -1e-6) & (planes["ring_slack"] >= 1e-6)
-    assert held[0, 0, 2] and report["flush_held_cells"] == int(held.sum())
     flush_groups = report["table"].values()
-    assert sum(group["flush_held"]["cells"] for group in flush_groups) == int(held.sum())
-    assert sum(group["flush_held"]["errors"]["com"] for group in flush_groups) == int(
-        ((planes["com"] != (flush.probability >= 0.5)) & held).sum())
-    assert all(0 <= group["flush_held"]["errors"][name] <= group["errors"][name]
-               for group in [*groups, *flush_groups] for name in group["errors"])
-    assert all(group["flush_held"]["cells"] == 0 for group in groups)
+    for kind, held in (("flush_held", geometric & (planes["com_slack"] < 1e-6) & (planes["ring_slack"] >= 1e-6)),
+                       ("wall_held", geometric & (planes["ring_slack"] < 1e-6) & (planes["wall_slack"] >= 1e-6))):
+        assert held[0 if kind == "flush_held" else 1, 0, 2] and report[f"{kind}_cells"] == int(held.sum())
+        assert sum(group[kind]["cells"] for group in flush_groups) == int(held.sum())
+        assert sum(group[kind]["errors"]["com"] for group in flush_groups) == int(
+            ((planes["com"] != (flush.probability >= 0.5)) & held).sum())
+        assert all(0 <= group[kind]["false_stable"][name] <= group[kind]["errors"][name] <= group["errors"][name]
+                   for group in [*groups, *flush_groups] for name in group["errors"])
+        assert all(group[kind]["cells"] == 0 for group in groups)
 
     # Samples of another pallet height would be normalised wrongly: refused, naming both pallets.
     taller = str(tmp_path / "taller")
