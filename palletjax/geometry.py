@@ -47,8 +47,10 @@ class PlacementFeatures(NamedTuple):
     # float32, inches: the centre's distance inside the hull of the supported cells and of the stretches
     # of the footprint's boundary where a neighbour stands at exactly the resting height (`with_ring`)
     ring_slack: jax.Array | None = None
-    # the same with the stretches where a neighbour stands at or above the resting height (`with_wall`):
-    # a taller neighbour is a wall that the box's far side, tipping away from its support, runs into
+    # float32, inches (`with_wall`): the least over the hull normals u of the centre's slack along u past
+    # the supported cells, the flush stretches and the stretches of the footprint's sides facing u (outward
+    # normal . u > 0) where a taller neighbour stands: a box tipping along u, away from its support, runs
+    # its far side into such a wall; a wall beside it (a side parallel to u) does not stop it
     wall_slack: jax.Array | None = None
 
 
@@ -126,8 +128,8 @@ def placement_features(
     com_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
     ring_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
     wall_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
-    flush = _boundary_contacts(heightmap, dims, resting, config, walls=False) if with_ring else None
-    walled = _boundary_contacts(heightmap, dims, resting, config, walls=True) if with_wall else None
+    flush = _boundary_contacts(heightmap, dims, resting, config, walls=False) if with_ring or with_wall else None
+    walls = _boundary_contacts(heightmap, dims, resting, config, walls=True) if with_wall else None
     for a, b in HULL_DIRECTIONS if with_com or with_ring or with_wall else ():
         reach = jnp.full((size_x, size_y), -jnp.inf, jnp.float32)
         for i in range(k):
@@ -136,11 +138,11 @@ def placement_features(
             value = a * (i + 0.5) + best_column
             reach = jnp.where(row_supported[i], jnp.maximum(reach, value), reach)
         com_slack = jnp.minimum(com_slack, hull_edge_slack(reach, a, b, centre_x, centre_y))
-        if with_ring:
+        if with_ring or with_wall:
             ring_reach = jnp.maximum(reach, _contact_reach(flush, a, b, length, width))
             ring_slack = jnp.minimum(ring_slack, hull_edge_slack(ring_reach, a, b, centre_x, centre_y))
         if with_wall:
-            wall_reach = jnp.maximum(reach, _contact_reach(walled, a, b, length, width))
+            wall_reach = jnp.maximum(ring_reach, _contact_reach(walls, a, b, length, width, facing=True))
             wall_slack = jnp.minimum(wall_slack, hull_edge_slack(wall_reach, a, b, centre_x, centre_y))
     com_inside = com_slack > config.com_margin + 1e-6 if with_com else None
 
@@ -152,8 +154,8 @@ def placement_features(
 
 
 class _Contacts(NamedTuple):
-    """Where a neighbour outside the footprint stands at the resting height (or, for walls, at or above
-    it), per corner cell (L, W) int32: on each side, the first and last footprint column (x sides) or
+    """Where a neighbour outside the footprint stands at the resting height (or, for walls, above it),
+    per corner cell (L, W) int32: on each side, the first and last footprint column (x sides) or
     row (y sides) whose outside neighbour does (K and -1 where none does); the 4 diagonal ones (bool)."""
 
     near_x: tuple[jax.Array, jax.Array]  # side x = 0 (row x - 1): first, last column j in [0, w)
@@ -166,7 +168,7 @@ class _Contacts(NamedTuple):
 def _boundary_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array, config: EnvConfig,
                        walls: bool) -> _Contacts:
     """The footprint's flush neighbours (`_Contacts`) for oriented dims (3,) resting at `resting` (L, W),
-    and with `walls` its taller ones too.
+    or with `walls` its taller ones.
 
     A neighbour at exactly the resting height touches the box's edge: a placement shifted or turned by
     the noise rests on it in part. A taller one is a wall: the box's far side, tipping away from its
@@ -184,7 +186,7 @@ def _boundary_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array
         far_column = jnp.where(t == width, padded[:, 1 + t : 1 + t + size_y], far_column)
 
     def touches(view: jax.Array) -> jax.Array:
-        return (view >= resting) if walls else (view == resting)
+        return (view > resting) if walls else (view == resting)
 
     def side(line: jax.Array, along_x: bool, extent: jax.Array):
         first = jnp.full((size_x, size_y), k, jnp.int32)
@@ -212,10 +214,12 @@ def _boundary_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array
     )
 
 
-def _contact_reach(contacts: _Contacts, a: int, b: int, length: jax.Array, width: jax.Array) -> jax.Array:
+def _contact_reach(contacts: _Contacts, a: int, b: int, length: jax.Array, width: jax.Array,
+                   facing: bool = False) -> jax.Array:
     """(L, W) float32: the max of a x + b y over the touching stretches of the footprint's boundary and
     its touching corners, less (|a| + |b|) / 2: the reach `hull_edge_slack` takes (its unit cells'
-    convention)."""
+    convention). `facing`: only the stretches of the sides whose outward normal has a positive part
+    along (a, b), and no corners."""
     half_a, half_b = 0.5 * abs(a), 0.5 * abs(b)
     l, w = length.astype(jnp.float32), width.astype(jnp.float32)
 
@@ -226,15 +230,16 @@ def _contact_reach(contacts: _Contacts, a: int, b: int, length: jax.Array, width
         end = (last + 1) if coefficient > 0 else first
         return jnp.where(last >= 0, coefficient * end.astype(jnp.float32), -jnp.inf)
 
-    values = [
-        stretch(contacts.near_x, b) - half_a - half_b,  # x = 0, y over the stretch
-        a * l + stretch(contacts.far_x, b) - half_a - half_b,
-        stretch(contacts.near_y, a) - half_a - half_b,  # y = 0, x over the stretch
-        b * w + stretch(contacts.far_y, a) - half_a - half_b,
+    sides = [  # (outward normal . (a, b) > 0, value)
+        (a < 0, stretch(contacts.near_x, b) - half_a - half_b),  # x = 0, y over the stretch
+        (a > 0, a * l + stretch(contacts.far_x, b) - half_a - half_b),
+        (b < 0, stretch(contacts.near_y, a) - half_a - half_b),  # y = 0, x over the stretch
+        (b > 0, b * w + stretch(contacts.far_y, a) - half_a - half_b),
     ]
-    for touches, (px, py) in zip(contacts.corners, ((0.0, 0.0), (0.0, w), (l, 0.0), (l, w))):
+    values = [value for faces, value in sides if faces or not facing]
+    for touches, (px, py) in zip(contacts.corners if not facing else (), ((0.0, 0.0), (0.0, w), (l, 0.0), (l, w))):
         values.append(jnp.where(touches, a * px + b * py - half_a - half_b, -jnp.inf))
-    return functools.reduce(jnp.maximum, values)
+    return functools.reduce(jnp.maximum, values)  # (a, b) != 0: some side faces it
 
 
 def _pad(heightmap: jax.Array, config: EnvConfig) -> jax.Array:

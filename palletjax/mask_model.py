@@ -12,7 +12,8 @@ w / W, h / H broadcast over the grid. `extra_inputs` adds planes the geometry de
 signed distance inside the support hull, the resting height, and the centre's distance inside the
 hull widened by the footprint edges flush with a neighbour at the resting height (`ring_slack`: the
 noise puts a box flush with such a neighbour partly on it), and that hull widened by taller
-neighbours too (`wall_slack`: a wall stops a box tipping into it); they cost one `placement_features`
+neighbours on the side the box would tip to (`wall_slack`: a wall stops a box tipping into it); they
+cost one `placement_features`
 pass per mask and are measured against the 4 planes in the mask experiment. `MASS_INPUTS` add the
 boxes' masses, which no plane above holds though the labels depend on them: the box's mass, and the
 mass of the box topping each cell (`MassInputs`, from the state's placed boxes). `STATE_INPUTS` add
@@ -57,9 +58,9 @@ EXTRA_INPUTS = {
     "ring_slack": "the centre's distance inside the hull of the supported cells and of the footprint's edges "
                   "where a neighbour stands at exactly the resting height (a box the noise shifts or turns "
                   "onto it rests on it in part), in, clipped to +-SLACK_SCALE, / SLACK_SCALE",
-    "wall_slack": "the same with the footprint's edges where a neighbour stands at or above the resting height "
-                  "(a taller one is a wall the box's far side runs into as it tips), in, clipped and scaled "
-                  "as ring_slack",
+    "wall_slack": "ring_slack's least slack over the hull normals u with the stretches of the footprint's sides "
+                  "facing u where a taller neighbour stands added along u (a wall the box's far side runs "
+                  "into as it tips along u), in, clipped and scaled as ring_slack",
 }
 SLACK_SCALE = 4.0  # in
 # Input planes of the boxes' masses, which the geometry cannot give: the labels are physics at each

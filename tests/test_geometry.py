@@ -440,36 +440,57 @@ def test_ring_slack_takes_a_flush_diagonal_neighbour_as_the_corner_point():
     heightmap[15, 13] = 6
     assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, 3.0 / np.sqrt(5.0), 3.0 / np.sqrt(5.0)), abs=1e-6)
     heightmap[15, 13] = 0
-    heightmap[4, 13] = 9  # a taller one at the near-x far-y corner instead: (0, 8); edge (10, 3)-(0, 8), normal (1, 2)
-    assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, -1.0, (10 + 6 - (5 + 8)) / np.sqrt(5.0)), abs=1e-6)
+    heightmap[4, 13] = 6  # the near-x far-y corner instead: (0, 8); edge (10, 3)-(0, 8), normal (1, 2)
+    assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, *[(10 + 6 - (5 + 8)) / np.sqrt(5.0)] * 2), abs=1e-6)
+    heightmap[4, 13] = 9  # a taller corner: a wall touches no side, so it stops nothing
+    assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, -1.0, -1.0), abs=1e-6)
+
+
+def test_wall_slack_counts_a_wall_on_the_side_the_box_tips_to_not_beside_it():
+    # The 10 x 8 box on (5, 5) on a tower under its first 3 columns (y 5..7): it tips towards +y. A wall
+    # 9 high beside its far side (column y = 13, x 5..14) stops that (wall_slack 4, as flush above); the
+    # same wall beside its +x side instead (row x = 15, y 5..12) is parallel to the tipping: -1.
+    heightmap = empty()
+    heightmap[5:15, 5:8] = 6
+    heightmap[5:15, 13] = 9
+    assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, -1.0, 4.0), abs=1e-6)
+    heightmap[5:15, 13] = 0
+    heightmap[15, 5:13] = 9
+    assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, -1.0, -1.0), abs=1e-6)
 
 
 def _reference_ring_slack(heightmap: np.ndarray, dims, x: int, y: int, walls: bool) -> float:
-    """NumPy: the 16-normal polygon of the supported unit cells' corners, the flush (with `walls`: flush
-    or taller) stretches of the footprint's boundary and such diagonal corners, the centre's least
-    slack in it."""
+    """NumPy: the least over the 16 normals u of the centre's slack along u past the supported unit
+    cells' corners, the flush stretches of the footprint's boundary and its flush diagonal corners, and
+    with `walls` the stretches of the sides facing u (outward normal . u > 0) beside a taller cell."""
     length, width = int(dims[0]), int(dims[1])
     size_x, size_y = heightmap.shape
     rest = heightmap[x : x + length, y : y + width].max()
     points = [(i + di, j + dj) for i, j in np.argwhere(heightmap[x : x + length, y : y + width] == rest)
               for di in (0, 1) for dj in (0, 1)]
 
-    def flush(cx, cy):
-        inside = 0 <= cx < size_x and 0 <= cy < size_y
-        return inside and (heightmap[cx, cy] >= rest if walls else heightmap[cx, cy] == rest)
+    def height(cx, cy):
+        return heightmap[cx, cy] if 0 <= cx < size_x and 0 <= cy < size_y else -1
 
+    taller = {"x0": [], "xl": [], "y0": [], "yw": []}  # the wall stretches of each side
     for j in range(width):
-        points += [(0, j), (0, j + 1)] if flush(x - 1, y + j) else []
-        points += [(length, j), (length, j + 1)] if flush(x + length, y + j) else []
+        for side, cx, px in (("x0", x - 1, 0), ("xl", x + length, length)):
+            points += [(px, j), (px, j + 1)] if height(cx, y + j) == rest else []
+            taller[side] += [(px, j), (px, j + 1)] if height(cx, y + j) > rest else []
     for i in range(length):
-        points += [(i, 0), (i + 1, 0)] if flush(x + i, y - 1) else []
-        points += [(i, width), (i + 1, width)] if flush(x + i, y + width) else []
+        for side, cy, py in (("y0", y - 1, 0), ("yw", y + width, width)):
+            points += [(i, py), (i + 1, py)] if height(x + i, cy) == rest else []
+            taller[side] += [(i, py), (i + 1, py)] if height(x + i, cy) > rest else []
     for cx, cy, px, py in ((x - 1, y - 1, 0, 0), (x - 1, y + width, 0, width),
                            (x + length, y - 1, length, 0), (x + length, y + width, length, width)):
-        points += [(px, py)] if flush(cx, cy) else []
-    normals = np.array(geometry.HULL_DIRECTIONS, np.float64)
-    reach = (np.array(points, np.float64) @ normals.T).max(axis=0)
-    return float(np.min((reach - normals @ np.array([length / 2, width / 2])) / np.linalg.norm(normals, axis=1)))
+        points += [(px, py)] if height(cx, cy) == rest else []
+    least = np.inf
+    for a, b in geometry.HULL_DIRECTIONS:
+        facing = [side for side, faces in (("x0", a < 0), ("xl", a > 0), ("y0", b < 0), ("yw", b > 0)) if faces]
+        chosen = points + ([p for side in facing for p in taller[side]] if walls else [])
+        reach = max(a * px + b * py for px, py in chosen)
+        least = min(least, (reach - (a * length / 2 + b * width / 2)) / np.hypot(a, b))
+    return float(least)
 
 
 def test_ring_slack_equals_brute_force_on_random_stacks_of_equal_heights():
