@@ -32,6 +32,8 @@
 #         --pooled OUT/eval_fresh48 --out experiments/results/label_noise.json
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh scaling       # issue 5: 1 GPU or all visible
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh env           # issue 2 and 4: env + U-Net, ~4 min
+#   source .whl/prelude && bash benchmarks/gpu_suite.sh mask-planes   # issue 4: the U-Net with tipwall13s1's
+#       5 geometry planes, and without them in the same call (their cost)
 set -uo pipefail
 out=${OUT:-benchmarks/results}
 card=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '_'))" 2>/dev/null | tail -1)
@@ -79,7 +81,11 @@ for part in "$@"; do
     env)
       timeout 280 python3 benchmarks/env_throughput.py --out "$out/env_throughput_$card.json" 2>&1 | quiet | tail -10
       timeout 280 python3 benchmarks/mask_model.py --out "$out/mask_model_$card.json" 2>&1 | quiet | tail -16 ;;
+    mask-planes)
+      timeout 270 python3 benchmarks/mask_model.py --out "$out/mask_model_$card.json" 2>&1 | quiet | tail -16
+      timeout 270 python3 benchmarks/mask_model.py --extra-inputs support slack resting ring_slack wall_slack \
+        --out "$out/mask_model_planes_$card.json" 2>&1 | quiet | tail -16 ;;
     *)
-      echo "unknown part $part (early-exit, labeling, labeling10, labeling50, labeling-carriers-only, agreement, mask-train, mask-eval, relabel, scaling, env)" >&2; exit 2 ;;
+      echo "unknown part $part (early-exit, labeling, labeling10, labeling50, labeling-carriers-only, agreement, mask-train, mask-eval, relabel, scaling, env, mask-planes)" >&2; exit 2 ;;
   esac
 done

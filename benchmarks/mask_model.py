@@ -9,10 +9,15 @@ over `--repeats` calls with `block_until_ready`; the figure is the median:
   * training: one jitted Adam step on a batch of --train-batch-sizes samples.
 Inputs are random heightmaps and boxes of the paper's sizes (the network's cost does not depend on
 the values). Parameters are freshly initialised: speed does not depend on training either.
+`--extra-inputs` adds planes the geometry derives (`mask_model.EXTRA_INPUTS`), computed inside every
+timed call as the environment's mask and training compute them: run it with and without them to
+see their cost.
 
     python benchmarks/mask_model.py                        # the paper grid, the default U-Net, JSON out
     python benchmarks/mask_model.py --batch-sizes 1 8 --env-batch-sizes 1 --train-batch-sizes 8 \\
         --features 8 16 --repeats 2 --out /tmp/mask_model.json   # a CPU smoke run
+    python benchmarks/mask_model.py --extra-inputs support slack resting ring_slack wall_slack \
+        --out benchmarks/results/mask_model_planes.json         # the same with tipwall13s1's geometry planes
 """
 
 from __future__ import annotations
@@ -77,7 +82,8 @@ def random_inputs(key: jax.Array, batch: int, config: EnvConfig) -> tuple[jax.Ar
 def run(args: argparse.Namespace) -> dict[str, Any]:
     config = EnvConfig(pallet_length=args.pallet[0], pallet_width=args.pallet[1], height_limit=args.pallet[2],
                        buffer_size=args.buffer)
-    model = mask_model.MaskModel(mask_model.MaskModelConfig.for_env(config, features=tuple(args.features)))
+    model = mask_model.MaskModel(mask_model.MaskModelConfig.for_env(config, features=tuple(args.features),
+                                                                    extra_inputs=tuple(args.extra_inputs)))
     key = jax.random.PRNGKey(args.seed)
     params = model.init(key)
     num_params = int(sum(np.prod(leaf.shape) for leaf in jax.tree.leaves(params)))
@@ -131,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--buffer", type=int, default=3, help="N buffered boxes for the buffer-mask figure")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--extra-inputs", nargs="*", default=[], choices=sorted(mask_model.EXTRA_INPUTS),
+                        metavar="NAME", help="geometry planes after the paper's 4 (mask_model.EXTRA_INPUTS: "
+                                             + ", ".join(mask_model.EXTRA_INPUTS) + ")")
     parser.add_argument("--out", default=None, help="JSON path (default benchmarks/results/mask_model_<device>.json)")
     args = parser.parse_args(argv)
     for name in ("batch_sizes", "env_batch_sizes", "train_batch_sizes", "features"):

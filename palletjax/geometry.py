@@ -172,7 +172,7 @@ def _boundary_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array
 
     A neighbour at exactly the resting height touches the box's edge: a placement shifted or turned by
     the noise rests on it in part. A taller one is a wall: the box's far side, tipping away from its
-    support, runs into it. Lower ones are gaps. About 6K shifted views of the heightmap padded with -1
+    support, runs into it. Lower ones are gaps. About 8K shifted views of the heightmap padded with -1
     (below every resting height) on every side.
     """
     size_x, size_y = config.pallet_length, config.pallet_width
