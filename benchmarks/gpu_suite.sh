@@ -82,7 +82,7 @@ for part in "$@"; do
       timeout 280 python3 benchmarks/env_throughput.py --out "$out/env_throughput_$card.json" 2>&1 | quiet | tail -10
       timeout 280 python3 benchmarks/mask_model.py --out "$out/mask_model_$card.json" 2>&1 | quiet | tail -16 ;;
     mask-planes)
-      timeout 270 python3 benchmarks/mask_model.py --out "$out/mask_model_$card.json" 2>&1 | quiet | tail -16
+      timeout 270 python3 benchmarks/mask_model.py --out "$out/mask_model_4planes_$card.json" 2>&1 | quiet | tail -16
       timeout 270 python3 benchmarks/mask_model.py --extra-inputs support slack resting ring_slack wall_slack \
         --out "$out/mask_model_planes_$card.json" 2>&1 | quiet | tail -16 ;;
     *)

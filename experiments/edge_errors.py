@@ -12,9 +12,9 @@ the label-noise fit). Each group's errors are also counted as false-stable ones 
 physically unstable), as those on cells the labeller decided without simulating, and as those on
 cells whose centre is not inside its support hull but is inside that hull widened by the footprint's
 edges flush with a neighbour at the resting height (`flush_held`: the noise sets the box partly on
-that neighbour; `geometry.placement_features`' ring_slack), or, not inside that one either, inside
-the hull widened by the edges with a neighbour at or above the resting height (`wall_held`: a wall
-the box runs into as it tips; wall_slack). Samples whose
+that neighbour; `geometry.placement_features`' ring_slack), or, not inside that one either, held
+by wall_slack (`wall_held`: a taller neighbour beside a side the box tips towards, a wall it runs
+into). Samples whose
 input the `--exclude-seen` folders hold are dropped, as `mask_iou.py` drops them, so the totals
 match its report.
 

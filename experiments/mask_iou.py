@@ -62,8 +62,8 @@ def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: in
     """(M, L, W) planes of each sample's (heightmap, oriented box) from one `placement_features` pass:
     the support-rule and CoM masks (bool), the centre's distance inside its support hull
     ("com_slack", float32 in; 0 exactly on its edge), inside that hull widened by the footprint's
-    edges flush with a neighbour at the resting height ("ring_slack"), and by those with a neighbour
-    at or above it ("wall_slack")."""
+    edges flush with a neighbour at the resting height ("ring_slack"), and its slack with the walls
+    (taller neighbours) on the sides the box would tip towards added ("wall_slack")."""
     length, width = samples.grid
     dims_bound = int(max(samples.box_dims.max(), 1))
     # Only the grid, H and the footprint bound K matter to the geometry functions.

@@ -13,8 +13,8 @@ signed distance inside the support hull, the resting height, and the centre's di
 hull widened by the footprint edges flush with a neighbour at the resting height (`ring_slack`: the
 noise puts a box flush with such a neighbour partly on it), and that hull widened by taller
 neighbours on the side the box would tip to (`wall_slack`: a wall stops a box tipping into it); they
-cost one `placement_features`
-pass per mask and are measured against the 4 planes in the mask experiment. `MASS_INPUTS` add the
+cost one `placement_features` pass per mask and are measured against the 4 planes in the mask
+experiment. `MASS_INPUTS` add the
 boxes' masses, which no plane above holds though the labels depend on them: the box's mass, and the
 mass of the box topping each cell (`MassInputs`, from the state's placed boxes). `STATE_INPUTS` add
 what the heightmap hides under each box: how well the box topping each cell was supported when it

@@ -444,6 +444,12 @@ def test_ring_slack_takes_a_flush_diagonal_neighbour_as_the_corner_point():
     assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, *[(10 + 6 - (5 + 8)) / np.sqrt(5.0)] * 2), abs=1e-6)
     heightmap[4, 13] = 9  # a taller corner: a wall touches no side, so it stops nothing
     assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, -1.0, -1.0), abs=1e-6)
+    # A footprint 1 wide: a 4 x 1 x 3 box on (5, 5) resting on its last cell (x 8) only, centre x = 7 past
+    # it by 1 in; a flush cell diagonally at (4, 6) adds the corner (0, 1). The 16-normal polygon of
+    # [3, 4] x [0, 1] and (0, 1) holds the centre (2, 0.5) by 1 / sqrt 5, along the normal (-1, -2).
+    heightmap = empty()
+    heightmap[8, 5] = heightmap[4, 6] = 6
+    assert ring_slack(heightmap, 5, 5, dims=(4, 1, 3)) == pytest.approx((-1.0, *[1 / np.sqrt(5.0)] * 2), abs=1e-6)
 
 
 def test_wall_slack_counts_a_wall_on_the_side_the_box_tips_to_not_beside_it():
@@ -495,16 +501,16 @@ def _reference_ring_slack(heightmap: np.ndarray, dims, x: int, y: int, walls: bo
 
 def test_ring_slack_equals_brute_force_on_random_stacks_of_equal_heights():
     # Boxes all 3 high dropped at random: many neighbours share a resting height, on every side and at
-    # the pallet's edges (where nothing is flush); random footprints up to the bound K = 10.
+    # the pallet's edges (where nothing is flush); footprints with sides 1 and the bound K = 10 among them.
     rng = np.random.default_rng(0)
     widened = walled = 0
-    for _ in range(4):
+    for footprint in ((1, 1), (1, 10), (10, 1), (9, 10), (6, 5), (3, 7)):
         heightmap = np.zeros((25, 25), np.int64)
         for _ in range(30):
             box_l, box_w = rng.integers(2, 9, 2)
             x, y = rng.integers(0, 26 - box_l), rng.integers(0, 26 - box_w)
             heightmap[x : x + box_l, y : y + box_w] = heightmap[x : x + box_l, y : y + box_w].max() + 3
-        dims = np.array([rng.integers(1, 11), rng.integers(1, 11), 3])
+        dims = np.array([*footprint, 3])
         features = _ring_features(jnp.asarray(heightmap, jnp.int32), jnp.asarray(dims, jnp.int32), PAPER_CONFIG)
         ring, com = np.asarray(features.ring_slack), np.asarray(features.com_slack)
         wall = np.asarray(features.wall_slack)

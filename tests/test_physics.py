@@ -428,6 +428,24 @@ def test_a_box_past_its_support_flush_with_a_neighbour_stands_only_where_the_noi
     np.testing.assert_array_equal(mjx_stable(flush, CUBE_DIMS, BRICK_MASS, [cell], noise), [[True, False]])
 
 
+def test_a_box_past_its_support_tipping_into_a_wall_stands():
+    # The same cube 1 in past its tower's edge, its far side x = 10 now against a wall 12 high (two cubes
+    # stacked on x 10..15): turning about the tower's edge, its far side's top moves into the wall within
+    # a degree, so it stands shifted towards the wall or 0.1 in away from it. Without the wall it falls.
+    # `wall_slack` counts the wall (the side the box tips to faces it); `ring_slack` does not.
+    walled = build((CUBE, 0, 5, TOWER_MASS), (CUBE, 10, 5, TOWER_MASS), (CUBE, 10, 5, TOWER_MASS))
+    alone = build((CUBE, 0, 5, TOWER_MASS))
+    cell = (4, 5)
+    features = geometry.placement_features(walled.heightmap, jnp.asarray(CUBE_DIMS), ENV, with_ring=True, with_wall=True)
+    assert int(walled.heightmap[10, 5]) == 12 and int(features.resting_height[cell]) == 6
+    assert (float(features.com_slack[cell]), float(features.ring_slack[cell])) == pytest.approx((-1.0, -1.0))
+    assert float(features.wall_slack[cell]) == pytest.approx(3.0)
+    noise = Noise(np.array([[0.0, -0.1]]), np.zeros((1, 2)), np.zeros((1, 2)))
+    np.testing.assert_array_equal(c_stable(walled, CUBE_DIMS, BRICK_MASS, [cell], noise), [[True, True]])
+    np.testing.assert_array_equal(mjx_stable(walled, CUBE_DIMS, BRICK_MASS, [cell], noise), [[True, True]])
+    np.testing.assert_array_equal(c_stable(alone, CUBE_DIMS, BRICK_MASS, [cell], noise), [[False, False]])
+
+
 # -- labels ----------------------------------------------------------------------------------------
 
 
