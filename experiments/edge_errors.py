@@ -77,13 +77,13 @@ def main(argv: list[str] | None = None) -> int:
               "none are reported", file=sys.stderr)
 
     height_limit = int(report["height_limit"])
-    planes = mask_iou.placement_planes(samples, height_limit)  # one geometry pass: the CoM mask and the slack
+    planes = mask_iou.placement_planes(samples, height_limit, widened=True)  # one geometry pass: CoM mask, slacks
     cells = samples.geometric
     truth = samples.probability >= 0.5
     stable_count = np.rint(samples.probability * draws[0]).astype(int)
     knife = mask_iou.on_knife_edge(stable_count, draws[0])
-    edge = cells & (np.abs(planes["com_slack"]) < settle_time.EDGE_TOLERANCE)
     tolerance = settle_time.EDGE_TOLERANCE
+    edge = cells & (np.abs(planes["com_slack"]) < tolerance)
     held = {"flush_held": cells & (planes["com_slack"] < tolerance) & (planes["ring_slack"] >= tolerance),
             "wall_held": cells & (planes["ring_slack"] < tolerance) & (planes["wall_slack"] >= tolerance)}
     masks = {"com": planes["com"]}
@@ -116,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
            "excluded_as_seen": dropped, "runs": [os.path.abspath(run) for run in args.run],
            "oracle_from": os.path.abspath(args.oracle_from), "draws": draws[0], "feasible_cells": int(cells.sum()),
            "simulated_cells": int((cells & samples.simulated).sum()),
-           "centre_on_hull_edge_cells": int(edge.sum()), **{f"{kind}_cells": int(where.sum()) for kind, where in held.items()}, "table": table}
+           "centre_on_hull_edge_cells": int(edge.sum()),
+           **{f"{kind}_cells": int(where.sum()) for kind, where in held.items()}, "table": table}
     atomic_write_json(args.out, out)
     print(f"{len(samples)} samples, {int(cells.sum())} feasible cells, {int(edge.sum())} with the centre on the hull's edge")
     for group, row in table.items():

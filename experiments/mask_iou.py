@@ -58,12 +58,14 @@ def on_knife_edge(stable_count, draws) -> np.ndarray:
     return np.abs(np.asarray(stable_count) / draws - 0.5) <= KNIFE_EDGE + 1e-9
 
 
-def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: int = 512) -> dict[str, np.ndarray]:
+def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: int = 512,
+                     widened: bool = False) -> dict[str, np.ndarray]:
     """(M, L, W) planes of each sample's (heightmap, oriented box) from one `placement_features` pass:
-    the support-rule and CoM masks (bool), the centre's distance inside its support hull
-    ("com_slack", float32 in; 0 exactly on its edge), inside that hull widened by the footprint's
-    edges flush with a neighbour at the resting height ("ring_slack"), and its slack with the walls
-    (taller neighbours) on the sides the box would tip towards added ("wall_slack")."""
+    the support-rule and CoM masks (bool) and the centre's distance inside its support hull
+    ("com_slack", float32 in; 0 exactly on its edge); with `widened` (two more boundary passes) also
+    inside that hull widened by the footprint's edges flush with a neighbour at the resting height
+    ("ring_slack"), and its slack with the walls (taller neighbours) on the sides the box would tip
+    towards added ("wall_slack")."""
     length, width = samples.grid
     dims_bound = int(max(samples.box_dims.max(), 1))
     # Only the grid, H and the footprint bound K matter to the geometry functions.
@@ -71,12 +73,12 @@ def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: in
                        box_sizes=((dims_bound, 1, 1),), box_counts=(1,))
 
     def one(heightmap, dims):
-        features = geometry.placement_features(heightmap, dims, config, with_ring=True, with_wall=True)
+        features = geometry.placement_features(heightmap, dims, config, with_ring=widened, with_wall=widened)
         return (geometry.support_rule(features, dims), features.com_inside & features.geometric,
-                features.com_slack, features.ring_slack, features.wall_slack)
+                features.com_slack, *((features.ring_slack, features.wall_slack) if widened else ()))
 
     planes = jax.jit(jax.vmap(one))
-    parts = {"support": [], "com": [], "com_slack": [], "ring_slack": [], "wall_slack": []}
+    parts = {"support": [], "com": [], "com_slack": [], **({"ring_slack": [], "wall_slack": []} if widened else {})}
     for begin in range(0, len(samples), batch_size):
         index = np.minimum(np.arange(begin, begin + batch_size), len(samples) - 1)
         keep = min(batch_size, len(samples) - begin)

@@ -861,7 +861,7 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     dataset.Dataset(flush_data).append(flush, SCENE_CONFIG)
     assert edge_errors.main(["--data", flush_data, "--run", run, "--oracle-from", out, "--out", flush_out]) == 0
     report = json.load(open(flush_out))
-    planes = mask_iou.placement_planes(flush, 8)
+    planes = mask_iou.placement_planes(flush, 8, widened=True)
     flush_groups = report["table"].values()
     for kind, held in (("flush_held", geometric & (planes["com_slack"] < 1e-6) & (planes["ring_slack"] >= 1e-6)),
                        ("wall_held", geometric & (planes["ring_slack"] < 1e-6) & (planes["wall_slack"] >= 1e-6))):
