@@ -16,7 +16,7 @@ see their cost.
     python benchmarks/mask_model.py                        # the paper grid, the default U-Net, JSON out
     python benchmarks/mask_model.py --batch-sizes 1 8 --env-batch-sizes 1 --train-batch-sizes 8 \\
         --features 8 16 --repeats 2 --out /tmp/mask_model.json   # a CPU smoke run
-    python benchmarks/mask_model.py --extra-inputs support slack resting ring_slack wall_slack \
+    python benchmarks/mask_model.py --extra-inputs support slack resting ring_slack wall_slack \\
         --out benchmarks/results/mask_model_planes.json         # the same with tipwall13s1's geometry planes
 """
 
