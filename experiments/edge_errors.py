@@ -14,7 +14,9 @@ cells whose centre is not inside its support hull but is inside that hull widene
 edges flush with a neighbour at the resting height (`flush_held`: the noise sets the box partly on
 that neighbour; `geometry.placement_features`' ring_slack), or, not inside that one either, held
 by wall_slack (`wall_held`: a taller neighbour beside a side the box tips towards, a wall it runs
-into). Samples whose
+into); the wall-held cells off the knife edge are split again by the friction the support's edge
+must supply for the wall to hold the box (`wall_friction`: the centre's distance past the edge over
+the wall's height, `FRICTION_BINS`). Samples whose
 input the `--exclude-seen` folders hold are dropped, as `mask_iou.py` drops them, so the totals
 match its report.
 
@@ -40,6 +42,9 @@ import settle_time  # noqa: E402
 
 from palletjax import dataset, mask_model  # noqa: E402
 from palletjax.io import atomic_write_json  # noqa: E402
+
+FRICTION_BINS = (0.0, 1e-6, 0.2, 0.3, 0.5, 1.0, np.inf)  # wall_friction's bins: [lo, hi), the last [1, inf]
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -112,12 +117,21 @@ def main(argv: list[str] | None = None) -> int:
                           "false_stable": {name: int((mask & ~truth & chosen & where).sum())
                                            for name, mask in masks.items()}}
                    for kind, where in held.items()}}
+    wall_held = held["wall_held"] & ~knife
+    friction = planes["wall_friction"]
+    by_friction = []
+    for low, high in zip(FRICTION_BINS[:-1], FRICTION_BINS[1:]):
+        chosen = wall_held & (friction >= low) & ((friction < high) | (high == np.inf))
+        by_friction.append({"friction_from": low, "friction_to": None if high == np.inf else high,
+                            "cells": int(chosen.sum()), "stable": int((chosen & truth).sum()),
+                            "errors": {name: int(((mask != truth) & chosen).sum()) for name, mask in masks.items()}})
     out = {"data": [os.path.abspath(folder) for folder in args.data], "samples": len(samples),
            "excluded_as_seen": dropped, "runs": [os.path.abspath(run) for run in args.run],
            "oracle_from": os.path.abspath(args.oracle_from), "draws": draws[0], "feasible_cells": int(cells.sum()),
            "simulated_cells": int((cells & samples.simulated).sum()),
            "centre_on_hull_edge_cells": int(edge.sum()),
-           **{f"{kind}_cells": int(where.sum()) for kind, where in held.items()}, "table": table}
+           **{f"{kind}_cells": int(where.sum()) for kind, where in held.items()}, "table": table,
+           "wall_held_off_the_knife_edge_by_friction": by_friction}
     atomic_write_json(args.out, out)
     print(f"{len(samples)} samples, {int(cells.sum())} feasible cells, {int(edge.sum())} with the centre on the hull's edge")
     for group, row in table.items():
@@ -128,6 +142,11 @@ def main(argv: list[str] | None = None) -> int:
         for kind in held:
             print(f"{'  of them ' + kind.replace('_', '-'):32s} cells {row[kind]['cells']:7d}  "
                   + ", ".join(f"{name} {count}" for name, count in row[kind]["errors"].items()))
+    print("wall-held cells off the knife edge by wall_friction:")
+    for row in by_friction:
+        high = "inf" if row["friction_to"] is None else f"{row['friction_to']:g}"
+        print(f"  [{row['friction_from']:g}, {high}) cells {row['cells']:5d}  stable {row['stable']:5d}  "
+              + ", ".join(f"{name} {count}" for name, count in row["errors"].items()))
     print(f"written to {args.out}")
     return 0
 

@@ -64,8 +64,9 @@ def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: in
     the support-rule and CoM masks (bool) and the centre's distance inside its support hull
     ("com_slack", float32 in; 0 exactly on its edge); with `widened` (two more boundary passes) also
     inside that hull widened by the footprint's edges flush with a neighbour at the resting height
-    ("ring_slack"), and its slack with the walls (taller neighbours) on the sides the box would tip
-    towards added ("wall_slack")."""
+    ("ring_slack"), its slack with the walls (taller neighbours) on the sides the box would tip
+    towards added ("wall_slack"), and the friction its support's edge must supply for those walls to
+    hold it ("wall_friction", `geometry.PlacementFeatures.wall_friction`)."""
     length, width = samples.grid
     dims_bound = int(max(samples.box_dims.max(), 1))
     # Only the grid, H and the footprint bound K matter to the geometry functions.
@@ -73,12 +74,15 @@ def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: in
                        box_sizes=((dims_bound, 1, 1),), box_counts=(1,))
 
     def one(heightmap, dims):
-        features = geometry.placement_features(heightmap, dims, config, with_ring=widened, with_wall=widened)
+        features = geometry.placement_features(heightmap, dims, config, with_ring=widened, with_wall=widened,
+                                               with_friction=widened)
         return (geometry.support_rule(features, dims), features.com_inside & features.geometric,
-                features.com_slack, *((features.ring_slack, features.wall_slack) if widened else ()))
+                features.com_slack,
+                *((features.ring_slack, features.wall_slack, features.wall_friction) if widened else ()))
 
     planes = jax.jit(jax.vmap(one))
-    parts = {"support": [], "com": [], "com_slack": [], **({"ring_slack": [], "wall_slack": []} if widened else {})}
+    parts = {"support": [], "com": [], "com_slack": [],
+             **({"ring_slack": [], "wall_slack": [], "wall_friction": []} if widened else {})}
     for begin in range(0, len(samples), batch_size):
         index = np.minimum(np.arange(begin, begin + batch_size), len(samples) - 1)
         keep = min(batch_size, len(samples) - begin)

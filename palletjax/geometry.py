@@ -34,6 +34,9 @@ def hull_edge_slack(reach: jax.Array, a: int, b: int, centre_x: jax.Array, centr
     return (reach + 0.5 * (abs(a) + abs(b)) - (a * centre_x + b * centre_y)) / float(np.hypot(a, b))
 
 
+_PAST_TOLERANCE = 1e-6  # in: a centre less than this past a hull edge is on it (the slacks are exact to ~1e-7)
+
+
 class PlacementFeatures(NamedTuple):
     """Per-corner-cell facts for one oriented box; every field is (L, W)."""
 
@@ -52,6 +55,14 @@ class PlacementFeatures(NamedTuple):
     # normal . u > 0) where a taller neighbour stands: a box tipping along u, away from its support, runs
     # its far side into such a wall; a wall beside it (a side parallel to u) does not stop it
     wall_slack: jax.Array | None = None
+    # float32, friction coefficient (`with_friction`): the most, over the hull normals u along which the
+    # centre lies past the widened hull's edge (ring_slack's hull) by e_u in, of e_u / z_u, z_u the height
+    # above the resting height (up to the box's top) of the tallest neighbour beside a side facing u: the
+    # friction under the support edge that a wall must lean on to hold the box (a box tipping along u
+    # presses its far side into the wall at height z_u with the force that balances its weight's moment,
+    # m g e_u / z_u, which the support edge must resist by friction); 0 where the centre is inside along
+    # every u, inf where it is past along some u that no wall faces
+    wall_friction: jax.Array | None = None
 
 
 def oriented_dims(dims: jax.Array, orientation: jax.Array) -> jax.Array:
@@ -67,7 +78,7 @@ def all_orientations(dims: jax.Array) -> jax.Array:
 
 def placement_features(
     heightmap: jax.Array, dims: jax.Array, config: EnvConfig, with_com: bool = True, with_ring: bool = False,
-    with_wall: bool = False,
+    with_wall: bool = False, with_friction: bool = False,
 ) -> PlacementFeatures:
     """Facts about placing a box of oriented `dims` (3,) int32 with its corner on every cell.
 
@@ -79,6 +90,8 @@ def placement_features(
         `com_inside` and `com_slack` are None.
       with_ring: compute `ring_slack` too (about as much again); else it is None.
       with_wall: compute `wall_slack` too (as much again); else it is None.
+      with_friction: compute `wall_friction` too (the walls' pass, if `with_wall` has not paid for it);
+        else it is None.
     Returns:
       PlacementFeatures of (L, W) arrays; values where the box leaves the pallet are meaningless
       and masked out by `geometric`.
@@ -128,9 +141,13 @@ def placement_features(
     com_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
     ring_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
     wall_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
-    flush = _boundary_contacts(heightmap, dims, resting, config, walls=False) if with_ring or with_wall else None
-    walls = _boundary_contacts(heightmap, dims, resting, config, walls=True) if with_wall else None
-    for a, b in HULL_DIRECTIONS if with_com or with_ring or with_wall else ():
+    wall_friction = jnp.zeros((size_x, size_y), jnp.float32)
+    widened = with_ring or with_wall or with_friction
+    flush = _boundary_contacts(heightmap, dims, resting, config, walls=False) if widened else None
+    walls = _boundary_contacts(heightmap, dims, resting, config, walls=True) if with_wall or with_friction else None
+    if with_friction:  # per side x = 0, x = l, y = 0, y = w: the tallest neighbour's height over the box's base
+        contact = [jnp.clip(tallest - resting, 0, dims[2]).astype(jnp.float32) for tallest in walls.tallest]
+    for a, b in HULL_DIRECTIONS if with_com or widened else ():
         reach = jnp.full((size_x, size_y), -jnp.inf, jnp.float32)
         for i in range(k):
             first, last = row_first[i : i + size_x], row_last[i : i + size_x]
@@ -138,9 +155,17 @@ def placement_features(
             value = a * (i + 0.5) + best_column
             reach = jnp.where(row_supported[i], jnp.maximum(reach, value), reach)
         com_slack = jnp.minimum(com_slack, hull_edge_slack(reach, a, b, centre_x, centre_y))
-        if with_ring or with_wall:
+        if widened:
             ring_reach = jnp.maximum(reach, _contact_reach(flush, a, b, length, width))
-            ring_slack = jnp.minimum(ring_slack, hull_edge_slack(ring_reach, a, b, centre_x, centre_y))
+            slack_u = hull_edge_slack(ring_reach, a, b, centre_x, centre_y)
+            ring_slack = jnp.minimum(ring_slack, slack_u)
+        if with_friction:
+            height_u = functools.reduce(jnp.maximum, [side for side, faces in zip(contact, (a < 0, a > 0, b < 0, b > 0))
+                                                      if faces])  # (a, b) != 0: some side faces it
+            past = jnp.maximum(-slack_u, 0.0)  # e_u, in; 0 where the centre is inside along u
+            ratio = jnp.where(past > _PAST_TOLERANCE, past / jnp.where(height_u > 0, height_u, 1.0), 0.0)
+            wall_friction = jnp.maximum(wall_friction, jnp.where((past > _PAST_TOLERANCE) & (height_u <= 0),
+                                                                 jnp.inf, ratio))
         if with_wall:
             wall_reach = jnp.maximum(ring_reach, _contact_reach(walls, a, b, length, width, facing=True))
             wall_slack = jnp.minimum(wall_slack, hull_edge_slack(wall_reach, a, b, centre_x, centre_y))
@@ -150,7 +175,7 @@ def placement_features(
     summed = footprint_sum(heightmap, dims, config)
     return PlacementFeatures(resting, support_count, corner_count, summed, com_inside,
                              com_slack if with_com else None, geometric, ring_slack if with_ring else None,
-                             wall_slack if with_wall else None)
+                             wall_slack if with_wall else None, wall_friction if with_friction else None)
 
 
 class _Contacts(NamedTuple):
@@ -163,6 +188,8 @@ class _Contacts(NamedTuple):
     near_y: tuple[jax.Array, jax.Array]  # side y = 0 (column y - 1): first, last row i in [0, l)
     far_y: tuple[jax.Array, jax.Array]  # side y = w (column y + w)
     corners: tuple[jax.Array, jax.Array, jax.Array, jax.Array]  # at (0, 0), (0, w), (l, 0), (l, w)
+    # per side (near_x, far_x, near_y, far_y): the tallest outside neighbour's height, in (-1: off the pallet)
+    tallest: tuple[jax.Array, jax.Array, jax.Array, jax.Array]
 
 
 def _boundary_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array, config: EnvConfig,
@@ -191,12 +218,14 @@ def _boundary_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array
     def side(line: jax.Array, along_x: bool, extent: jax.Array):
         first = jnp.full((size_x, size_y), k, jnp.int32)
         last = jnp.full((size_x, size_y), -1, jnp.int32)
+        tallest = jnp.full((size_x, size_y), -1, jnp.int32)
         for t in range(k):
             view = line[1 + t : 1 + t + size_x] if along_x else line[:, 1 + t : 1 + t + size_y]
             touching = (t < extent) & touches(view)
             first = jnp.where(touching & (first == k), t, first)
             last = jnp.where(touching, t, last)
-        return first, last
+            tallest = jnp.where(t < extent, jnp.maximum(tallest, view), tallest)
+        return (first, last), tallest
 
     def corner(line: jax.Array, offset: jax.Array) -> jax.Array:  # the row's cell at column y + offset, 1..K
         view = line[:, 2 : 2 + size_y]
@@ -204,13 +233,13 @@ def _boundary_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array
             view = jnp.where(t == offset, line[:, 1 + t : 1 + t + size_y], view)
         return touches(view)
 
+    (near_x, near_x_top), (far_x, far_x_top) = side(near_row, False, width), side(far_row, False, width)
+    (near_y, near_y_top), (far_y, far_y_top) = side(near_column, True, length), side(far_column, True, length)
     return _Contacts(
-        near_x=side(near_row, False, width),
-        far_x=side(far_row, False, width),
-        near_y=side(near_column, True, length),
-        far_y=side(far_column, True, length),
+        near_x=near_x, far_x=far_x, near_y=near_y, far_y=far_y,
         corners=(touches(near_row[:, :size_y]), corner(near_row, width),
                  touches(far_row[:, :size_y]), corner(far_row, width)),
+        tallest=(near_x_top, far_x_top, near_y_top, far_y_top),
     )
 
 

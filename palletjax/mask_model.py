@@ -12,7 +12,9 @@ w / W, h / H broadcast over the grid. `extra_inputs` adds planes the geometry de
 signed distance inside the support hull, the resting height, and the centre's distance inside the
 hull widened by the footprint edges flush with a neighbour at the resting height (`ring_slack`: the
 noise puts a box flush with such a neighbour partly on it), and that hull widened by taller
-neighbours on the side the box would tip to (`wall_slack`: a wall stops a box tipping into it); they
+neighbours on the side the box would tip to (`wall_slack`: a wall stops a box tipping into it), and
+the friction the support edge must supply for such a wall to hold it (`wall_friction`: a low wall
+holds a box far past its edge only by pushing it back along its support, which then slides); they
 cost one `placement_features` pass per mask and are measured against the 4 planes in the mask
 experiment. `MASS_INPUTS` add the
 boxes' masses, which no plane above holds though the labels depend on them: the box's mass, and the
@@ -61,8 +63,12 @@ EXTRA_INPUTS = {
     "wall_slack": "ring_slack's least slack over the hull normals u with the stretches of the footprint's sides "
                   "facing u where a taller neighbour stands added along u (a wall the box's far side runs "
                   "into as it tips along u), in, clipped and scaled as ring_slack",
+    "wall_friction": "the friction coefficient the support edge must supply for the walls to hold the box "
+                     "(geometry.PlacementFeatures.wall_friction: e / z, the centre e in past the widened hull's "
+                     "edge, z in the height of the wall it tips into), clipped to FRICTION_SCALE, / FRICTION_SCALE",
 }
 SLACK_SCALE = 4.0  # in
+FRICTION_SCALE = 1.0  # twice the physics' default friction (0.5): beyond it no wall holds a box
 # Input planes of the boxes' masses, which the geometry cannot give: the labels are physics at each
 # sample's own masses (EnvParams' uniform draw), so a network without them can only learn the
 # probability averaged over masses. They need `MassInputs` next to the heightmaps and boxes.
@@ -297,13 +303,15 @@ class MaskModel:
         features = geometry.placement_features(heightmap.astype(jnp.int32), box, config.geometry_config(),
                                                with_com="slack" in config.extra_inputs,
                                                with_ring="ring_slack" in config.extra_inputs,
-                                               with_wall="wall_slack" in config.extra_inputs)
+                                               with_wall="wall_slack" in config.extra_inputs,
+                                               with_friction="wall_friction" in config.extra_inputs)
         area = (box[0] * box[1]).astype(jnp.float32)
         planes = {
             "support": lambda: features.support_count.astype(jnp.float32) / jnp.maximum(area, 1.0),
             "slack": lambda: jnp.clip(features.com_slack, -SLACK_SCALE, SLACK_SCALE) / SLACK_SCALE,
             "ring_slack": lambda: jnp.clip(features.ring_slack, -SLACK_SCALE, SLACK_SCALE) / SLACK_SCALE,
             "wall_slack": lambda: jnp.clip(features.wall_slack, -SLACK_SCALE, SLACK_SCALE) / SLACK_SCALE,
+            "wall_friction": lambda: jnp.minimum(features.wall_friction, FRICTION_SCALE) / FRICTION_SCALE,
             "resting": lambda: features.resting_height.astype(jnp.float32) / config.height_limit,
         }
         stacked = jnp.stack([planes[name]() for name in config.geometry_inputs], axis=-1)

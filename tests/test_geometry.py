@@ -398,7 +398,7 @@ def test_placed_slacks_are_the_com_slack_each_box_was_placed_with():
 
 @functools.partial(jax.jit, static_argnums=2)
 def _ring_features(heightmap, dims, config):
-    return geometry.placement_features(heightmap, dims, config, with_ring=True, with_wall=True)
+    return geometry.placement_features(heightmap, dims, config, with_ring=True, with_wall=True, with_friction=True)
 
 
 def ring_slack(heightmap, x, y, dims=BOX, config=PAPER_CONFIG) -> tuple[float, float, float]:
@@ -465,10 +465,47 @@ def test_wall_slack_counts_a_wall_on_the_side_the_box_tips_to_not_beside_it():
     assert ring_slack(heightmap, 5, 5) == pytest.approx((-1.0, -1.0, -1.0), abs=1e-6)
 
 
+@pytest.mark.parametrize(
+    "wall, friction",
+    [
+        (((5, 15), 13, 9), 1 / 3),  # the far side's wall 3 in above the resting height: e / z = 1 / 3
+        (((5, 15), 13, 8), 1 / 2),  # 2 in above it
+        (((5, 15), 13, 20), 1 / 6),  # taller than the box: it presses at most at its top, 6 in up
+        (((5, 7), 13, 9), 1 / 3),  # a stretch of wall: its height counts (wall_slack says how far it spans)
+        (((5, 15), 13, 6), 0.0),  # flush: the widened hull holds the centre, nothing tips
+        ((15, (5, 13), 9), np.inf),  # beside the +x side, parallel to the tipping: no wall faces it
+        (None, np.inf),  # nothing beside the footprint
+    ],
+)
+def test_wall_friction_is_the_centre_past_the_edge_over_the_height_of_the_wall_it_tips_into(wall, friction):
+    # The 10 x 8 x 6 box on (5, 5) on a tower 6 high under its first 3 columns (y 5..7): its centre y = 9 is
+    # 1 in past the tower's edge (y = 8), the least slack along +y; along every other normal it is inside.
+    heightmap = empty()
+    heightmap[5:15, 5:8] = 6
+    if wall is not None:
+        rows, columns, height = wall
+        rows, columns = (slice(*rows) if isinstance(rows, tuple) else rows,
+                         slice(*columns) if isinstance(columns, tuple) else columns)
+        heightmap[rows, columns] = height
+    features = _ring_features(jnp.asarray(heightmap, jnp.int32), jnp.asarray(BOX, jnp.int32), PAPER_CONFIG)
+    assert float(features.wall_friction[5, 5]) == pytest.approx(friction, abs=1e-6)
+    assert _reference_wall_friction(heightmap, BOX, 5, 5) == pytest.approx(friction, abs=1e-6)
+    plain = geometry.placement_features(jnp.asarray(heightmap, jnp.int32), jnp.asarray(BOX, jnp.int32),
+                                        PAPER_CONFIG, with_ring=True, with_wall=True)
+    assert plain.wall_friction is None
+
+
 def _reference_ring_slack(heightmap: np.ndarray, dims, x: int, y: int, walls: bool) -> float:
     """NumPy: the least over the 16 normals u of the centre's slack along u past the supported unit
     cells' corners, the flush stretches of the footprint's boundary and its flush diagonal corners, and
     with `walls` the stretches of the sides facing u (outward normal . u > 0) beside a taller cell."""
+    return min(slack for slack, _ in _reference_slacks(heightmap, dims, x, y, walls))
+
+
+def _reference_slacks(heightmap: np.ndarray, dims, x: int, y: int, walls: bool) -> list[tuple[float, float]]:
+    """Per normal u of `geometry.HULL_DIRECTIONS`: (the slack `_reference_ring_slack` takes the least
+    of, the height above the resting height, up to the box's top, of the tallest cell beside a side
+    facing u; 0 for none)."""
     length, width = int(dims[0]), int(dims[1])
     size_x, size_y = heightmap.shape
     rest = heightmap[x : x + length, y : y + width].max()
@@ -490,13 +527,24 @@ def _reference_ring_slack(heightmap: np.ndarray, dims, x: int, y: int, walls: bo
     for cx, cy, px, py in ((x - 1, y - 1, 0, 0), (x - 1, y + width, 0, width),
                            (x + length, y - 1, length, 0), (x + length, y + width, length, width)):
         points += [(px, py)] if height(cx, cy) == rest else []
-    least = np.inf
+    beside = {"x0": [height(x - 1, y + j) for j in range(width)], "xl": [height(x + length, y + j) for j in range(width)],
+              "y0": [height(x + i, y - 1) for i in range(length)], "yw": [height(x + i, y + width) for i in range(length)]}
+    slacks = []
     for a, b in geometry.HULL_DIRECTIONS:
         facing = [side for side, faces in (("x0", a < 0), ("xl", a > 0), ("y0", b < 0), ("yw", b > 0)) if faces]
         chosen = points + ([p for side in facing for p in taller[side]] if walls else [])
         reach = max(a * px + b * py for px, py in chosen)
-        least = min(least, (reach - (a * length / 2 + b * width / 2)) / np.hypot(a, b))
-    return float(least)
+        wall = max(min(max(max(beside[side]) - rest, 0), int(dims[2])) for side in facing)
+        slacks.append((float((reach - (a * length / 2 + b * width / 2)) / np.hypot(a, b)), float(wall)))
+    return slacks
+
+
+def _reference_wall_friction(heightmap: np.ndarray, dims, x: int, y: int) -> float:
+    """NumPy: the most over the normals u along which the centre is past the flush-widened hull (by
+    e_u > 0) of e_u / (the wall's height along u), inf where no wall faces u; 0 where it is past none."""
+    ratios = [-slack / wall if wall > 0 else np.inf
+              for slack, wall in _reference_slacks(heightmap, dims, x, y, False) if slack < -1e-6]
+    return float(max(ratios, default=0.0))
 
 
 def test_ring_slack_equals_brute_force_on_random_stacks_of_equal_heights():
@@ -522,3 +570,26 @@ def test_ring_slack_equals_brute_force_on_random_stacks_of_equal_heights():
                 widened += ring[x, y] > com[x, y] + 1e-6
                 walled += wall[x, y] > ring[x, y] + 1e-6
     assert widened > 50 and walled > 50  # the draw exercises flush and taller neighbours
+
+
+def test_wall_friction_equals_brute_force_on_random_stacks():
+    # Boxes 1-7 high dropped at random: walls of every height, lower and taller than the box (which
+    # clips them), on several sides at once, and centres past their hull along several normals.
+    rng = np.random.default_rng(1)
+    finite = held = 0
+    for footprint, height in (((1, 1), 2), ((1, 10), 4), ((10, 1), 3), ((9, 10), 5), ((6, 5), 2), ((3, 7), 6)):
+        heightmap = np.zeros((25, 25), np.int64)
+        for _ in range(30):
+            box_l, box_w = rng.integers(2, 9, 2)
+            x, y = rng.integers(0, 26 - box_l), rng.integers(0, 26 - box_w)
+            heightmap[x : x + box_l, y : y + box_w] = heightmap[x : x + box_l, y : y + box_w].max() + rng.integers(1, 8)
+        dims = np.array([*footprint, height])
+        features = _ring_features(jnp.asarray(heightmap, jnp.int32), jnp.asarray(dims, jnp.int32), PAPER_CONFIG)
+        friction = np.asarray(features.wall_friction)
+        for x in range(26 - dims[0]):
+            for y in range(26 - dims[1]):
+                expected = _reference_wall_friction(heightmap, dims, x, y)
+                assert friction[x, y] == pytest.approx(expected, abs=1e-5), (footprint, x, y)
+                finite += 0 < expected < np.inf
+                held += expected == 0
+    assert finite > 25 and held > 50  # walls hold some tipping boxes (38 here), and some centres are inside

@@ -131,6 +131,23 @@ def test_ring_slack_plane_on_a_hand_built_scene():
     assert np.all(planes[:, 3:, :, 4:] == 0.0)  # off the pallet
 
 
+def test_wall_friction_plane_on_a_hand_built_scene():
+    # A tower 3 high under x = 0 (y 0..1) of a 6 x 5 pallet; the 4 x 2 x 3 box on (0, 0) rests on it with
+    # its centre x = 2 1 in past the tower's edge. A wall on x = 4 (y 0..1), 5 high, holds it 2 in above
+    # its base: friction 1/2 of FRICTION_SCALE; 4 high, 1 in above: 1, as no wall (clipped, infinite).
+    config = MaskModelConfig(6, 5, 10, features=(8, 8), extra_inputs=("wall_slack", "wall_friction"), max_footprint=4)
+    heightmap = np.zeros((3, 6, 5), np.int32)
+    heightmap[:, 0, :2] = 3
+    heightmap[0, 4, :2] = 5
+    heightmap[1, 4, :2] = 4
+    planes = np.asarray(MaskModel(config).inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 3]] * 3)))
+    scale = mask_model.FRICTION_SCALE
+    np.testing.assert_allclose(planes[:, 0, 0, 5], [0.5 / scale, 1.0 / scale, 1.0], atol=1e-6)
+    np.testing.assert_allclose(planes[:2, 0, 0, 4], 1.0 / mask_model.SLACK_SCALE, atol=1e-6)  # both walls hold it
+    np.testing.assert_allclose(planes[:, 1, 2, 5], 0.0, atol=1e-6)  # on (1, 2), on the floor: centre inside
+    assert np.all(planes[:, 3:, :, 4:] == 0.0)  # off the pallet
+
+
 def test_extra_input_planes_on_a_hand_built_scene():
     # A 2 x 2 tower 3 high in the corner of a 6 x 5 pallet; a 4 x 2 x 1 box with its corner on (0, 0)
     # rests on the tower (half its base supported, centre at x = 2 on the tower's edge), on (2, 0)
@@ -770,7 +787,7 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert len(json.load(open(os.path.join(run, "metrics.json")))["history"]) == 2
     assert main(["train-mask", "--data", data, "--out", run, "--lr", "0"]) == 2
     assert main([*argv[:4], str(tmp_path / "other"), "--extra-inputs", "height"]) == 2
-    assert ("extra_inputs must be distinct names from ['resting', 'ring_slack', 'slack', 'support', 'wall_slack', 'box_mass', "
+    assert ("extra_inputs must be distinct names from ['resting', 'ring_slack', 'slack', 'support', 'wall_friction', 'wall_slack', 'box_mass', "
             "'top_mass', "
             "'top_slack']") in capsys.readouterr().err
     extra_run = str(tmp_path / "run_extra")
@@ -872,6 +889,13 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
         assert all(0 <= group[kind]["false_stable"][name] <= group[kind]["errors"][name] <= group["errors"][name]
                    for group in [*groups, *flush_groups] for name in group["errors"])
         assert all(group[kind]["cells"] == 0 for group in groups)
+    # Labels of one draw: nothing is on the knife edge, so the friction bins split every wall-held cell;
+    # the wall 1 in above the box's base holds its centre 0.5 in past the edge at friction 1/2.
+    bins = report["wall_held_off_the_knife_edge_by_friction"]
+    assert sum(row["cells"] for row in bins) == report["wall_held_cells"] > 0
+    assert planes["wall_friction"][1, 0, 2] == pytest.approx(0.5)
+    assert next(row for row in bins if row["friction_from"] == 0.5)["cells"] >= 1
+    assert sum(row["errors"]["com"] for row in bins) == sum(group["wall_held"]["errors"]["com"] for group in flush_groups)
 
     # Samples of another pallet height would be normalised wrongly: refused, naming both pallets.
     taller = str(tmp_path / "taller")

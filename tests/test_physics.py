@@ -95,18 +95,18 @@ def queue_state(env: Palletization, sizes, masses):
     )
 
 
-def action(x: int, y: int) -> jax.Array:
-    """Slot 0, orientation 0, corner (x, y)."""
-    return jnp.int32(encode_action(0, 0, x, y, ENV))
+def action(x: int, y: int, orientation: int = 0) -> jax.Array:
+    """Slot 0, corner (x, y)."""
+    return jnp.int32(encode_action(0, orientation, x, y, ENV))
 
 
 def build(*boxes):
-    """A state with boxes (size, x, y, mass kg) placed in order at their nominal poses."""
+    """A state with boxes (size, x, y, mass kg[, orientation]) placed in order at their nominal poses."""
     state = queue_state(_BUILDER, [b[0] for b in boxes], [b[3] for b in boxes])
-    for size, x, y, _ in boxes:
+    for size, x, y, _, *orientation in boxes:
         slot_size = int(state.queue_sizes[state.buffer_index[0]])
         assert slot_size == size
-        state, timestep = _builder_step(state, action(x, y))
+        state, timestep = _builder_step(state, action(x, y, *orientation))
         assert bool(timestep.placed_ok), f"could not place size {size} at {(x, y)}"
     return state
 
@@ -444,6 +444,25 @@ def test_a_box_past_its_support_tipping_into_a_wall_stands():
     np.testing.assert_array_equal(c_stable(walled, CUBE_DIMS, BRICK_MASS, [cell], noise), [[True, True]])
     np.testing.assert_array_equal(mjx_stable(walled, CUBE_DIMS, BRICK_MASS, [cell], noise), [[True, True]])
     np.testing.assert_array_equal(c_stable(alone, CUBE_DIMS, BRICK_MASS, [cell], noise), [[False, False]])
+
+
+def test_a_wall_holds_a_box_past_its_support_only_as_far_as_the_support_edges_friction_reaches():
+    # The cube 1 in past its tower's edge again, its far side x = 10 against a brick standing on end on
+    # x 10..15 (y 3..10 or 3..12): 10 high, its top 4 in above the cube's base, or 8 high, 2 in above.
+    # Held at height z, the tipping cube pushes the wall with m g e / z (its weight's moment about the
+    # tower's edge, e = 1 in) and the tower's edge must push it back as hard, by friction (0.5 of m g):
+    # e / z = 1/4 holds, 1/2 does not. `wall_friction` is that ratio; `wall_slack` holds both.
+    cell = (4, 5)
+    for orientation, top, friction, stands in ((5, 10, 0.25, True), (4, 8, 0.5, False)):
+        walled = build((CUBE, 0, 5, TOWER_MASS), (BRICK, 10, 3, TOWER_MASS, orientation))
+        assert int(walled.heightmap[10, 5]) == top
+        features = geometry.placement_features(walled.heightmap, jnp.asarray(CUBE_DIMS), ENV, with_wall=True,
+                                               with_friction=True)
+        assert float(features.wall_slack[cell]) == pytest.approx(3.0)
+        assert float(features.wall_friction[cell]) == pytest.approx(friction)
+        noise = Noise(np.array([[0.0, -0.1]]), np.zeros((1, 2)), np.zeros((1, 2)))
+        np.testing.assert_array_equal(c_stable(walled, CUBE_DIMS, BRICK_MASS, [cell], noise), [[stands, stands]])
+        np.testing.assert_array_equal(mjx_stable(walled, CUBE_DIMS, BRICK_MASS, [cell], noise), [[stands, stands]])
 
 
 # -- labels ----------------------------------------------------------------------------------------
