@@ -55,13 +55,14 @@ class PlacementFeatures(NamedTuple):
     # normal . u > 0) where a taller neighbour stands: a box tipping along u, away from its support, runs
     # its far side into such a wall; a wall beside it (a side parallel to u) does not stop it
     wall_slack: jax.Array | None = None
-    # float32, friction coefficient (`with_friction`): the most, over the hull normals u along which the
+    # float32, a friction coefficient (`with_friction`): the most, over the hull normals u along which the
     # centre lies past the widened hull's edge (ring_slack's hull) by e_u in, of e_u / z_u, z_u the height
-    # above the resting height (up to the box's top) of the tallest neighbour beside a side facing u: the
-    # friction under the support edge that a wall must lean on to hold the box (a box tipping along u
-    # presses its far side into the wall at height z_u with the force that balances its weight's moment,
-    # m g e_u / z_u, which the support edge must resist by friction); 0 where the centre is inside along
-    # every u, inf where it is past along some u that no wall faces
+    # above the resting height, clipped to [0, h], of the tallest neighbour beside a side facing u. A box
+    # tipping along u presses its far side into that wall at height z_u with the force that balances its
+    # weight's moment about the support edge, m g e_u / z_u: e_u / z_u is the friction the support edge
+    # needs to hold it there if the wall neither moves nor grips the box (a light wall slides first;
+    # tests/test_physics.py); 0 where the centre is inside along every u, inf where it is past along
+    # some u that no wall faces
     wall_friction: jax.Array | None = None
 
 
@@ -90,8 +91,8 @@ def placement_features(
         `com_inside` and `com_slack` are None.
       with_ring: compute `ring_slack` too (about as much again); else it is None.
       with_wall: compute `wall_slack` too (as much again); else it is None.
-      with_friction: compute `wall_friction` too (the walls' pass, if `with_wall` has not paid for it);
-        else it is None.
+      with_friction: compute `wall_friction` too (both boundary passes, the flush and the walls' one,
+        if `with_ring` and `with_wall` have not paid for them); else it is None.
     Returns:
       PlacementFeatures of (L, W) arrays; values where the box leaves the pallet are meaningless
       and masked out by `geometric`.
@@ -145,7 +146,7 @@ def placement_features(
     widened = with_ring or with_wall or with_friction
     flush = _boundary_contacts(heightmap, dims, resting, config, walls=False) if widened else None
     walls = _boundary_contacts(heightmap, dims, resting, config, walls=True) if with_wall or with_friction else None
-    if with_friction:  # per side x = 0, x = l, y = 0, y = w: the tallest neighbour's height over the box's base
+    if with_friction:  # per side x = 0, x = l, y = 0, y = w: the tallest neighbour's height over the box's base, in [0, h]
         contact = [jnp.clip(tallest - resting, 0, dims[2]).astype(jnp.float32) for tallest in walls.tallest]
     for a, b in HULL_DIRECTIONS if with_com or widened else ():
         reach = jnp.full((size_x, size_y), -jnp.inf, jnp.float32)

@@ -13,8 +13,8 @@ signed distance inside the support hull, the resting height, and the centre's di
 hull widened by the footprint edges flush with a neighbour at the resting height (`ring_slack`: the
 noise puts a box flush with such a neighbour partly on it), and that hull widened by taller
 neighbours on the side the box would tip to (`wall_slack`: a wall stops a box tipping into it), and
-the friction the support edge must supply for such a wall to hold it (`wall_friction`: a low wall
-holds a box far past its edge only by pushing it back along its support, which then slides); they
+the friction the support edge needs for such a wall to hold it (`wall_friction`: a low wall holds
+a box far past its edge only by pushing it back along its support, which then slides); they
 cost one `placement_features` pass per mask and are measured against the 4 planes in the mask
 experiment. `MASS_INPUTS` add the
 boxes' masses, which no plane above holds though the labels depend on them: the box's mass, and the
@@ -63,12 +63,13 @@ EXTRA_INPUTS = {
     "wall_slack": "ring_slack's least slack over the hull normals u with the stretches of the footprint's sides "
                   "facing u where a taller neighbour stands added along u (a wall the box's far side runs "
                   "into as it tips along u), in, clipped and scaled as ring_slack",
-    "wall_friction": "the friction coefficient the support edge must supply for the walls to hold the box "
-                     "(geometry.PlacementFeatures.wall_friction: e / z, the centre e in past the widened hull's "
-                     "edge, z in the height of the wall it tips into), clipped to FRICTION_SCALE, / FRICTION_SCALE",
+    "wall_friction": "the friction the support edge needs for the walls to hold the box if they neither move "
+                     "nor grip it (geometry.PlacementFeatures.wall_friction: e / z, the centre e in past the "
+                     "widened hull's edge, z in the height of the wall it tips into), clipped to FRICTION_SCALE, "
+                     "/ FRICTION_SCALE",
 }
 SLACK_SCALE = 4.0  # in
-FRICTION_SCALE = 1.0  # twice the physics' default friction (0.5): beyond it no wall holds a box
+FRICTION_SCALE = 1.0  # twice the physics' default friction (0.5): a support edge holds less than that
 # Input planes of the boxes' masses, which the geometry cannot give: the labels are physics at each
 # sample's own masses (EnvParams' uniform draw), so a network without them can only learn the
 # probability averaged over masses. They need `MassInputs` next to the heightmaps and boxes.

@@ -446,23 +446,29 @@ def test_a_box_past_its_support_tipping_into_a_wall_stands():
     np.testing.assert_array_equal(c_stable(alone, CUBE_DIMS, BRICK_MASS, [cell], noise), [[False, False]])
 
 
-def test_a_wall_holds_a_box_past_its_support_only_as_far_as_the_support_edges_friction_reaches():
+def test_a_wall_holds_a_box_past_its_support_only_as_far_as_friction_lets_it():
     # The cube 1 in past its tower's edge again, its far side x = 10 against a brick standing on end on
     # x 10..15 (y 3..10 or 3..12): 10 high, its top 4 in above the cube's base, or 8 high, 2 in above.
     # Held at height z, the tipping cube pushes the wall with m g e / z (its weight's moment about the
-    # tower's edge, e = 1 in) and the tower's edge must push it back as hard, by friction (0.5 of m g):
-    # e / z = 1/4 holds, 1/2 does not. `wall_friction` is that ratio; `wall_slack` holds both.
+    # tower's edge, e = 1 in), and two frictions must resist that push: the tower's edge's, pushing the
+    # cube back, and the wall's on what it stands on. `wall_friction` is e / z (1/4, 1/2); `wall_slack`
+    # holds both. A wall of 200 kg does not move: at friction 0.3 the tower's edge holds 1/4 and not 1/2.
+    # A wall of 2 kg at the default 0.5 slides instead: the push at 1/2 (1.5 kg of 3 kg x g) is more
+    # than its floor's friction (0.5 x 2 kg x g), at 1/4 (0.75 kg) it is not.
     cell = (4, 5)
+    grippy = dataclasses.replace(LONG_CONFIG, friction=0.3)
+    noise = Noise(np.array([[0.0, -0.1]]), np.zeros((1, 2)), np.zeros((1, 2)))
     for orientation, top, friction, stands in ((5, 10, 0.25, True), (4, 8, 0.5, False)):
-        walled = build((CUBE, 0, 5, TOWER_MASS), (BRICK, 10, 3, TOWER_MASS, orientation))
-        assert int(walled.heightmap[10, 5]) == top
-        features = geometry.placement_features(walled.heightmap, jnp.asarray(CUBE_DIMS), ENV, with_wall=True,
-                                               with_friction=True)
-        assert float(features.wall_slack[cell]) == pytest.approx(3.0)
-        assert float(features.wall_friction[cell]) == pytest.approx(friction)
-        noise = Noise(np.array([[0.0, -0.1]]), np.zeros((1, 2)), np.zeros((1, 2)))
-        np.testing.assert_array_equal(c_stable(walled, CUBE_DIMS, BRICK_MASS, [cell], noise), [[stands, stands]])
-        np.testing.assert_array_equal(mjx_stable(walled, CUBE_DIMS, BRICK_MASS, [cell], noise), [[stands, stands]])
+        for wall_mass, config in ((200.0, grippy), (TOWER_MASS, LONG_CONFIG)):
+            walled = build((CUBE, 0, 5, TOWER_MASS), (BRICK, 10, 3, wall_mass, orientation))
+            assert int(walled.heightmap[10, 5]) == top
+            features = geometry.placement_features(walled.heightmap, jnp.asarray(CUBE_DIMS), ENV, with_wall=True,
+                                                   with_friction=True)
+            assert float(features.wall_slack[cell]) == pytest.approx(3.0)
+            assert float(features.wall_friction[cell]) == pytest.approx(friction)
+            expected = [[stands, stands]]
+            np.testing.assert_array_equal(c_stable(walled, CUBE_DIMS, BRICK_MASS, [cell], noise, config), expected)
+            np.testing.assert_array_equal(mjx_stable(walled, CUBE_DIMS, BRICK_MASS, [cell], noise, config), expected)
 
 
 # -- labels ----------------------------------------------------------------------------------------
