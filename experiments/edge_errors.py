@@ -15,8 +15,8 @@ edges flush with a neighbour at the resting height (`flush_held`: the noise sets
 that neighbour; `geometry.placement_features`' ring_slack), or, not inside that one either, held
 by wall_slack (`wall_held`: a taller neighbour beside a side the box tips towards, a wall it runs
 into); the wall-held cells off the knife edge are split again by the friction the support's edge
-must supply for the wall to hold the box (`wall_friction`: the centre's distance past the edge over
-the wall's height, `FRICTION_BINS`). Samples whose
+needs for the wall to hold the box if the wall neither moves nor grips it (`wall_friction`: the
+centre's distance past the edge over the wall's height, `FRICTION_BINS`). Samples whose
 input the `--exclude-seen` folders hold are dropped, as `mask_iou.py` drops them, so the totals
 match its report.
 

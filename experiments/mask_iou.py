@@ -65,8 +65,8 @@ def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: in
     ("com_slack", float32 in; 0 exactly on its edge); with `widened` (two more boundary passes) also
     inside that hull widened by the footprint's edges flush with a neighbour at the resting height
     ("ring_slack"), its slack with the walls (taller neighbours) on the sides the box would tip
-    towards added ("wall_slack"), and the friction its support's edge must supply for those walls to
-    hold it ("wall_friction", `geometry.PlacementFeatures.wall_friction`)."""
+    towards added ("wall_slack"), and the friction its support's edge needs for those walls to hold
+    it if they neither move nor grip it ("wall_friction", `geometry.PlacementFeatures.wall_friction`)."""
     length, width = samples.grid
     dims_bound = int(max(samples.box_dims.max(), 1))
     # Only the grid, H and the footprint bound K matter to the geometry functions.
