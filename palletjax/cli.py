@@ -511,7 +511,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    help="U-Net channels per level (default 32 64 128)")
     train_mask_parser.add_argument("--extra-inputs", nargs="*", default=[], metavar="NAME",
                                    help="input planes after the paper's 4: names from palletjax.mask_model.EXTRA_INPUTS "
-                                        "(support, slack, resting, ring_slack, wall_slack, wall_friction), MASS_INPUTS (box_mass, top_mass) and STATE_INPUTS (top_slack)")
+                                        "(support, slack, resting, ring_slack, wall_slack, wall_friction), MASS_INPUTS (box_mass, top_mass, wall_push) "
+                                        "and STATE_INPUTS (top_slack)")
     train_mask_parser.add_argument("--augment", action="store_true",
                                    help="train on random mirror images and transposes of the samples (exact symmetries)")
     train_mask_parser.add_argument("--validation-fraction", type=float, default=0.1,

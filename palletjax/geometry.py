@@ -64,6 +64,14 @@ class PlacementFeatures(NamedTuple):
     # tests/test_physics.py); 0 where the centre is inside along every u, inf where it is past along
     # some u that no wall faces
     wall_friction: jax.Array | None = None
+    # float32, per contact cell (`with_push`, given the masses): the most, over the same normals u, of
+    # m e_u / (z_u M_u), M_u kg the masses of the boxes topping the taller neighbours beside the sides facing
+    # u summed over those cells: the push m g e_u / z_u of the tipping box (m kg) on those walls over their
+    # weight, each wall box counted once per cell it touches the footprint along. A wall slides when the
+    # push passes its floor's friction times its weight, so a light wall gives way where wall_friction
+    # says a fixed one holds (tests/test_physics.py). The sum over contact cells, not over distinct
+    # boxes, is what the held-out labels sort by best (README, "The walls' mass"). 0 and inf as wall_friction.
+    wall_push: jax.Array | None = None
 
 
 def oriented_dims(dims: jax.Array, orientation: jax.Array) -> jax.Array:
@@ -79,7 +87,7 @@ def all_orientations(dims: jax.Array) -> jax.Array:
 
 def placement_features(
     heightmap: jax.Array, dims: jax.Array, config: EnvConfig, with_com: bool = True, with_ring: bool = False,
-    with_wall: bool = False, with_friction: bool = False,
+    with_wall: bool = False, with_friction: bool = False, masses: tuple[jax.Array, jax.Array] | None = None,
 ) -> PlacementFeatures:
     """Facts about placing a box of oriented `dims` (3,) int32 with its corner on every cell.
 
@@ -93,6 +101,8 @@ def placement_features(
       with_wall: compute `wall_slack` too (as much again); else it is None.
       with_friction: compute `wall_friction` too (both boundary passes, the flush and the walls' one,
         if `with_ring` and `with_wall` have not paid for them); else it is None.
+      masses: (box (), top (L, W)) float32 kg: the box's mass and that of the placed box topping each cell
+        (`top_masses`); given, `wall_push` is computed too (with wall_friction's passes); else it is None.
     Returns:
       PlacementFeatures of (L, W) arrays; values where the box leaves the pallet are meaningless
       and masked out by `geometric`.
@@ -143,10 +153,14 @@ def placement_features(
     ring_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
     wall_slack = jnp.full((size_x, size_y), jnp.inf, jnp.float32)
     wall_friction = jnp.zeros((size_x, size_y), jnp.float32)
-    widened = with_ring or with_wall or with_friction
+    wall_push = jnp.zeros((size_x, size_y), jnp.float32)
+    with_push = masses is not None
+    tipping = with_friction or with_push  # the per-normal walls' heights
+    widened = with_ring or with_wall or tipping
     flush = _boundary_contacts(heightmap, dims, resting, config, walls=False) if widened else None
-    walls = _boundary_contacts(heightmap, dims, resting, config, walls=True) if with_wall or with_friction else None
-    if with_friction:  # per side x = 0, x = l, y = 0, y = w: the tallest neighbour's height over the box's base, in [0, h]
+    walls = (_boundary_contacts(heightmap, dims, resting, config, walls=True,
+                                top_mass=masses[1] if with_push else None) if with_wall or tipping else None)
+    if tipping:  # per side x = 0, x = l, y = 0, y = w: the tallest neighbour's height over the box's base, in [0, h]
         contact = [jnp.clip(tallest - resting, 0, dims[2]).astype(jnp.float32) for tallest in walls.tallest]
     for a, b in HULL_DIRECTIONS if with_com or widened else ():
         reach = jnp.full((size_x, size_y), -jnp.inf, jnp.float32)
@@ -160,13 +174,18 @@ def placement_features(
             ring_reach = jnp.maximum(reach, _contact_reach(flush, a, b, length, width))
             slack_u = hull_edge_slack(ring_reach, a, b, centre_x, centre_y)
             ring_slack = jnp.minimum(ring_slack, slack_u)
-        if with_friction:
-            height_u = functools.reduce(jnp.maximum, [side for side, faces in zip(contact, (a < 0, a > 0, b < 0, b > 0))
-                                                      if faces])  # (a, b) != 0: some side faces it
+        if tipping:
+            facing = (a < 0, a > 0, b < 0, b > 0)  # (a, b) != 0: some side faces it
+            height_u = functools.reduce(jnp.maximum, [side for side, faces in zip(contact, facing) if faces])
             past = jnp.maximum(-slack_u, 0.0)  # e_u, in; 0 where the centre is inside along u
-            ratio = jnp.where(past > _PAST_TOLERANCE, past / jnp.where(height_u > 0, height_u, 1.0), 0.0)
-            wall_friction = jnp.maximum(wall_friction, jnp.where((past > _PAST_TOLERANCE) & (height_u <= 0),
-                                                                 jnp.inf, ratio))
+            tips = past > _PAST_TOLERANCE
+            ratio = jnp.where(tips, past / jnp.where(height_u > 0, height_u, 1.0), 0.0)
+            unheld = tips & (height_u <= 0)
+            wall_friction = jnp.maximum(wall_friction, jnp.where(unheld, jnp.inf, ratio))
+        if with_push:  # a taller neighbour is a placed box, so M_u > 0 wherever height_u > 0
+            load_u = functools.reduce(jnp.add, [side for side, faces in zip(walls.load, facing) if faces])
+            push = masses[0] * ratio / jnp.where(load_u > 0, load_u, 1.0)
+            wall_push = jnp.maximum(wall_push, jnp.where(unheld, jnp.inf, push))
         if with_wall:
             wall_reach = jnp.maximum(ring_reach, _contact_reach(walls, a, b, length, width, facing=True))
             wall_slack = jnp.minimum(wall_slack, hull_edge_slack(wall_reach, a, b, centre_x, centre_y))
@@ -176,7 +195,8 @@ def placement_features(
     summed = footprint_sum(heightmap, dims, config)
     return PlacementFeatures(resting, support_count, corner_count, summed, com_inside,
                              com_slack if with_com else None, geometric, ring_slack if with_ring else None,
-                             wall_slack if with_wall else None, wall_friction if with_friction else None)
+                             wall_slack if with_wall else None, wall_friction if with_friction else None,
+                             wall_push if with_push else None)
 
 
 class _Contacts(NamedTuple):
@@ -191,12 +211,14 @@ class _Contacts(NamedTuple):
     corners: tuple[jax.Array, jax.Array, jax.Array, jax.Array]  # at (0, 0), (0, w), (l, 0), (l, w)
     # per side (near_x, far_x, near_y, far_y): the tallest outside neighbour's height, in (-1: off the pallet)
     tallest: tuple[jax.Array, jax.Array, jax.Array, jax.Array]
+    # per side, given `top_mass`: the touching neighbours' top masses summed, kg (float32); else None
+    load: tuple[jax.Array, jax.Array, jax.Array, jax.Array] | None = None
 
 
 def _boundary_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array, config: EnvConfig,
-                       walls: bool) -> _Contacts:
+                       walls: bool, top_mass: jax.Array | None = None) -> _Contacts:
     """The footprint's flush neighbours (`_Contacts`) for oriented dims (3,) resting at `resting` (L, W),
-    or with `walls` its taller ones.
+    or with `walls` its taller ones; with `top_mass` (L, W) kg also their top masses summed per side.
 
     A neighbour at exactly the resting height touches the box's edge: a placement shifted or turned by
     the noise rests on it in part. A taller one is a wall: the box's far side, tipping away from its
@@ -206,27 +228,39 @@ def _boundary_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array
     size_x, size_y = config.pallet_length, config.pallet_width
     k = config.max_footprint
     length, width = dims[0], dims[1]
-    padded = jnp.pad(heightmap.astype(jnp.int32), ((1, k), (1, k)), constant_values=-1)  # cell (x, y) at [1+x, 1+y]
-    near_row, near_column = padded[:size_x], padded[:, :size_y]  # row x - 1 (L, W+K+1), column y - 1 (L+K+1, W)
-    far_row, far_column = padded[1 : 1 + size_x], padded[:, 1 : 1 + size_y]
-    for t in range(1, k + 1):  # row x + l and column y + w: traced offsets, so a select over the bound
-        far_row = jnp.where(t == length, padded[1 + t : 1 + t + size_x], far_row)
-        far_column = jnp.where(t == width, padded[:, 1 + t : 1 + t + size_y], far_column)
+
+    def lines(padded: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """Rows x - 1 and x + l (L, W+K+1), columns y - 1 and y + w (L+K+1, W) of a grid padded by (1, K)."""
+        near_row, near_column = padded[:size_x], padded[:, :size_y]
+        far_row, far_column = padded[1 : 1 + size_x], padded[:, 1 : 1 + size_y]
+        for t in range(1, k + 1):  # row x + l and column y + w: traced offsets, so a select over the bound
+            far_row = jnp.where(t == length, padded[1 + t : 1 + t + size_x], far_row)
+            far_column = jnp.where(t == width, padded[:, 1 + t : 1 + t + size_y], far_column)
+        return near_row, far_row, near_column, far_column
+
+    heights = lines(jnp.pad(heightmap.astype(jnp.int32), ((1, k), (1, k)), constant_values=-1))  # cell (x, y) at [1+x, 1+y]
+    masses = (None,) * 4 if top_mass is None else lines(jnp.pad(top_mass.astype(jnp.float32), ((1, k), (1, k))))
 
     def touches(view: jax.Array) -> jax.Array:
         return (view > resting) if walls else (view == resting)
 
-    def side(line: jax.Array, along_x: bool, extent: jax.Array):
+    def side(line: jax.Array, mass_line: jax.Array | None, along_x: bool, extent: jax.Array):
         first = jnp.full((size_x, size_y), k, jnp.int32)
         last = jnp.full((size_x, size_y), -1, jnp.int32)
         tallest = jnp.full((size_x, size_y), -1, jnp.int32)
+        load = None if mass_line is None else jnp.zeros((size_x, size_y), jnp.float32)
         for t in range(k):
-            view = line[1 + t : 1 + t + size_x] if along_x else line[:, 1 + t : 1 + t + size_y]
+            def shift(grid: jax.Array) -> jax.Array:  # the neighbours of footprint row or column t
+                return grid[1 + t : 1 + t + size_x] if along_x else grid[:, 1 + t : 1 + t + size_y]
+
+            view = shift(line)
             touching = (t < extent) & touches(view)
             first = jnp.where(touching & (first == k), t, first)
             last = jnp.where(touching, t, last)
             tallest = jnp.where(t < extent, jnp.maximum(tallest, view), tallest)
-        return (first, last), tallest
+            if load is not None:
+                load = load + jnp.where(touching, shift(mass_line), 0.0)
+        return (first, last), tallest, load
 
     def corner(line: jax.Array, offset: jax.Array) -> jax.Array:  # the row's cell at column y + offset, 1..K
         view = line[:, 2 : 2 + size_y]
@@ -234,13 +268,17 @@ def _boundary_contacts(heightmap: jax.Array, dims: jax.Array, resting: jax.Array
             view = jnp.where(t == offset, line[:, 1 + t : 1 + t + size_y], view)
         return touches(view)
 
-    (near_x, near_x_top), (far_x, far_x_top) = side(near_row, False, width), side(far_row, False, width)
-    (near_y, near_y_top), (far_y, far_y_top) = side(near_column, True, length), side(far_column, True, length)
+    near_row, far_row, near_column, far_column = heights
+    (near_x, near_x_top, near_x_load), (far_x, far_x_top, far_x_load) = (
+        side(near_row, masses[0], False, width), side(far_row, masses[1], False, width))
+    (near_y, near_y_top, near_y_load), (far_y, far_y_top, far_y_load) = (
+        side(near_column, masses[2], True, length), side(far_column, masses[3], True, length))
     return _Contacts(
         near_x=near_x, far_x=far_x, near_y=near_y, far_y=far_y,
         corners=(touches(near_row[:, :size_y]), corner(near_row, width),
                  touches(far_row[:, :size_y]), corner(far_row, width)),
         tallest=(near_x_top, far_x_top, near_y_top, far_y_top),
+        load=None if top_mass is None else (near_x_load, far_x_load, near_y_load, far_y_load),
     )
 
 

@@ -17,8 +17,10 @@ the friction the support edge needs for such a wall to hold it (`wall_friction`:
 a box far past its edge only by pushing it back along its support, which then slides); they
 cost one `placement_features` pass per mask and are measured against the 4 planes in the mask
 experiment. `MASS_INPUTS` add the
-boxes' masses, which no plane above holds though the labels depend on them: the box's mass, and the
-mass of the box topping each cell (`MassInputs`, from the state's placed boxes). `STATE_INPUTS` add
+boxes' masses, which no plane above holds though the labels depend on them: the box's mass, the
+mass of the box topping each cell (`MassInputs`, from the state's placed boxes), and the push of a box
+tipping into walls over their weight (`wall_push`: a light wall slides where `wall_friction` says a
+fixed one holds; computed in the same `placement_features` pass). `STATE_INPUTS` add
 what the heightmap hides under each box: how well the box topping each cell was supported when it
 was placed (`top_slack`, from the same placed boxes). The grid is padded up to a multiple of 2^depth (25 -> 28 for two poolings;
 the pad reads as a wall at the height limit) and the output is cropped back to (L, W) logits.
@@ -76,8 +78,13 @@ FRICTION_SCALE = 1.0  # twice the physics' default friction (0.5): a support edg
 MASS_INPUTS = {
     "box_mass": "the box's mass / MASS_SCALE, broadcast over the grid",
     "top_mass": "mass of the placed box whose top each grid cell shows (0 on the floor) / MASS_SCALE",
+    "wall_push": "the push of the box tipping into the walls over their weight (geometry.PlacementFeatures."
+                 "wall_push: m e / (z M), M the walls' top masses summed over the cells they touch the footprint "
+                 "along; a light wall slides), clipped to PUSH_SCALE, / PUSH_SCALE",
 }
 MASS_SCALE = 10.0  # kg: EnvParams' default heaviest box
+PUSH_SCALE = 0.5  # the physics' default friction: one wall cell of a box pushed harder than that slides
+GEOMETRY_MASS_INPUTS = ("wall_push",)  # MASS_INPUTS that `placement_features` computes from the masses
 # A plane of the placed boxes' support, which the heightmap hides under each box: it needs `MassInputs`
 # with its `slack` field (`sample_masses(..., slack=True)`, `buffer_masses(..., slack=True)`).
 STATE_INPUTS = {
@@ -146,8 +153,9 @@ class MaskModelConfig:
 
     @property
     def geometry_inputs(self) -> tuple[str, ...]:
-        """The extra planes derived from (heightmap, box) by `geometry.placement_features`."""
-        return tuple(name for name in self.extra_inputs if name in EXTRA_INPUTS)
+        """The extra planes derived from (heightmap, box) by `geometry.placement_features`, in their
+        order in `extra_inputs` (GEOMETRY_MASS_INPUTS with the masses too)."""
+        return tuple(name for name in self.extra_inputs if name in EXTRA_INPUTS or name in GEOMETRY_MASS_INPUTS)
 
     @property
     def uses_masses(self) -> bool:
@@ -274,9 +282,6 @@ class MaskModel:
         box = boxes.astype(jnp.float32) / scale  # (B, 3)
         planes = [height[..., None], jnp.broadcast_to(box[:, None, None, :], (*height.shape, 3))]
         extra = {}  # name -> (B, L', W')
-        if config.geometry_inputs:
-            geometric = jnp.pad(jax.vmap(self._extra_planes)(heightmaps, boxes), (*pad, (0, 0)))  # 0 off the pallet
-            extra.update({name: geometric[..., i] for i, name in enumerate(config.geometry_inputs)})
         if config.uses_masses:
             if masses is None:
                 raise ValueError(f"this mask model's extra_inputs {config.extra_inputs} read the placed boxes: "
@@ -284,6 +289,15 @@ class MaskModel:
             if masses.box.shape != heightmaps.shape[:1] or masses.top.shape != heightmaps.shape:
                 raise ValueError(f"masses must be MassInputs(box {heightmaps.shape[:1]}, top {tuple(heightmaps.shape)}), "
                                  f"got box {tuple(masses.box.shape)}, top {tuple(masses.top.shape)}")
+        if config.geometry_inputs:
+            if any(name in GEOMETRY_MASS_INPUTS for name in config.geometry_inputs):
+                box_mass, top_mass = jnp.asarray(masses.box, jnp.float32), jnp.asarray(masses.top, jnp.float32)
+            else:  # unread: planes of the geometry alone
+                box_mass, top_mass = jnp.zeros(heightmaps.shape[:1], jnp.float32), jnp.zeros(heightmaps.shape, jnp.float32)
+            geometric = jax.vmap(self._extra_planes)(heightmaps, boxes, box_mass, top_mass)
+            geometric = jnp.pad(geometric, (*pad, (0, 0)))  # 0 off the pallet
+            extra.update({name: geometric[..., i] for i, name in enumerate(config.geometry_inputs)})
+        if config.uses_masses:
             extra["box_mass"] = jnp.broadcast_to(jnp.asarray(masses.box, jnp.float32)[:, None, None] / MASS_SCALE,
                                                  height.shape)
             extra["top_mass"] = jnp.pad(jnp.asarray(masses.top, jnp.float32) / MASS_SCALE, pad)
@@ -297,15 +311,19 @@ class MaskModel:
         planes.extend(extra[name][..., None] for name in config.extra_inputs)
         return jnp.concatenate(planes, axis=-1)
 
-    def _extra_planes(self, heightmap: jax.Array, box: jax.Array) -> jax.Array:
-        """(L, W) heights, (3,) oriented dims -> (L, W, E) float32 planes named by `extra_inputs`."""
+    def _extra_planes(self, heightmap: jax.Array, box: jax.Array, box_mass: jax.Array,
+                      top_mass: jax.Array) -> jax.Array:
+        """(L, W) heights, (3,) oriented dims, () kg and (L, W) kg masses (read only by GEOMETRY_MASS_INPUTS)
+        -> (L, W, E) float32 planes named by `geometry_inputs`."""
         config = self.config
         box = box.astype(jnp.int32)
+        push = "wall_push" in config.extra_inputs
         features = geometry.placement_features(heightmap.astype(jnp.int32), box, config.geometry_config(),
                                                with_com="slack" in config.extra_inputs,
                                                with_ring="ring_slack" in config.extra_inputs,
                                                with_wall="wall_slack" in config.extra_inputs,
-                                               with_friction="wall_friction" in config.extra_inputs)
+                                               with_friction="wall_friction" in config.extra_inputs,
+                                               masses=(box_mass, top_mass) if push else None)
         area = (box[0] * box[1]).astype(jnp.float32)
         planes = {
             "support": lambda: features.support_count.astype(jnp.float32) / jnp.maximum(area, 1.0),
@@ -313,6 +331,7 @@ class MaskModel:
             "ring_slack": lambda: jnp.clip(features.ring_slack, -SLACK_SCALE, SLACK_SCALE) / SLACK_SCALE,
             "wall_slack": lambda: jnp.clip(features.wall_slack, -SLACK_SCALE, SLACK_SCALE) / SLACK_SCALE,
             "wall_friction": lambda: jnp.minimum(features.wall_friction, FRICTION_SCALE) / FRICTION_SCALE,
+            "wall_push": lambda: jnp.minimum(features.wall_push, PUSH_SCALE) / PUSH_SCALE,
             "resting": lambda: features.resting_height.astype(jnp.float32) / config.height_limit,
         }
         stacked = jnp.stack([planes[name]() for name in config.geometry_inputs], axis=-1)

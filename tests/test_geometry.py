@@ -572,17 +572,23 @@ def test_ring_slack_equals_brute_force_on_random_stacks_of_equal_heights():
     assert widened > 50 and walled > 50  # the draw exercises flush and taller neighbours
 
 
+def _random_stack(rng: np.random.Generator) -> np.ndarray:
+    """(25, 25) int64: 30 boxes with footprints of 2..8 cells a side and heights 1-7 dropped at random."""
+    heightmap = np.zeros((25, 25), np.int64)
+    for _ in range(30):
+        box_l, box_w = rng.integers(2, 9, 2)
+        x, y = rng.integers(0, 26 - box_l), rng.integers(0, 26 - box_w)
+        heightmap[x : x + box_l, y : y + box_w] = heightmap[x : x + box_l, y : y + box_w].max() + rng.integers(1, 8)
+    return heightmap
+
+
 def test_wall_friction_equals_brute_force_on_random_stacks():
     # Boxes 1-7 high dropped at random: walls of every height, lower and taller than the box (which
     # clips them), on several sides at once, and centres past their hull along several normals.
     rng = np.random.default_rng(1)
     finite = held = 0
     for footprint, height in (((1, 1), 2), ((1, 10), 4), ((10, 1), 3), ((9, 10), 5), ((6, 5), 2), ((3, 7), 6)):
-        heightmap = np.zeros((25, 25), np.int64)
-        for _ in range(30):
-            box_l, box_w = rng.integers(2, 9, 2)
-            x, y = rng.integers(0, 26 - box_l), rng.integers(0, 26 - box_w)
-            heightmap[x : x + box_l, y : y + box_w] = heightmap[x : x + box_l, y : y + box_w].max() + rng.integers(1, 8)
+        heightmap = _random_stack(rng)
         dims = np.array([*footprint, height])
         features = _ring_features(jnp.asarray(heightmap, jnp.int32), jnp.asarray(dims, jnp.int32), PAPER_CONFIG)
         friction = np.asarray(features.wall_friction)
@@ -593,3 +599,71 @@ def test_wall_friction_equals_brute_force_on_random_stacks():
                 finite += 0 < expected < np.inf
                 held += expected == 0
     assert finite > 25 and held > 50  # walls hold some tipping boxes (38 here), and some centres are inside
+
+
+@pytest.mark.parametrize(
+    "wall, push",
+    [
+        (((5, 15), 13, 9), 4.0 * (1 / 3) / (10 * 2.0)),  # 10 wall cells of 2 kg along the far side, e / z = 1/3
+        (((5, 7), 13, 9), 4.0 * (1 / 3) / (2 * 2.0)),  # a stretch of 2 cells: a fifth of the weight pushed as hard
+        (((5, 15), 13, 20), 4.0 * (1 / 6) / (10 * 2.0)),  # taller than the box: it presses at its top, 6 in up
+        (((5, 15), 13, 6), 0.0),  # flush: the widened hull holds the centre, nothing tips
+        ((15, (5, 13), 9), np.inf),  # beside the +x side, parallel to the tipping: no wall faces it
+        (None, np.inf),  # nothing beside the footprint
+    ],
+)
+def test_wall_push_is_the_tipping_push_over_the_weight_of_the_wall_it_tips_into(wall, push):
+    # wall_friction's scene: the 10 x 8 x 6 box (4 kg) on (5, 5), its centre 1 in past its tower's edge
+    # along +y; the wall cells' top boxes weigh 2 kg, the tower's 3 kg (beside no side facing +y).
+    heightmap, top = empty(), np.zeros((25, 25), np.float32)
+    heightmap[5:15, 5:8], top[5:15, 5:8] = 6, 3.0
+    if wall is not None:
+        rows, columns, height = wall
+        rows, columns = (slice(*rows) if isinstance(rows, tuple) else rows,
+                         slice(*columns) if isinstance(columns, tuple) else columns)
+        heightmap[rows, columns], top[rows, columns] = height, 2.0
+    features = geometry.placement_features(jnp.asarray(heightmap), jnp.asarray(BOX, jnp.int32), PAPER_CONFIG,
+                                           with_friction=True, masses=(jnp.float32(4.0), jnp.asarray(top)))
+    assert float(features.wall_push[5, 5]) == pytest.approx(push, rel=1e-5, abs=1e-7)
+    assert _reference_wall_push(heightmap, top, 4.0, BOX, 5, 5) == pytest.approx(push, rel=1e-5, abs=1e-7)
+    # the masses change nothing else, and without them there is no push
+    plain = _ring_features(jnp.asarray(heightmap), jnp.asarray(BOX, jnp.int32), PAPER_CONFIG)
+    assert plain.wall_push is None
+    np.testing.assert_array_equal(np.asarray(features.wall_friction), np.asarray(plain.wall_friction))
+
+
+def _reference_wall_push(heightmap: np.ndarray, top: np.ndarray, mass: float, dims, x: int, y: int) -> float:
+    """NumPy: the most over the normals u along which the centre is past the flush-widened hull (by
+    e_u > 0) of mass e_u / (z_u M_u), z_u the wall's height along u (`_reference_slacks`) and M_u the
+    top masses of the taller cells beside the sides facing u summed; inf where no wall faces u."""
+    length, width = int(dims[0]), int(dims[1])
+    size_x, size_y = heightmap.shape
+    rest = heightmap[x : x + length, y : y + width].max()
+    beside = {"x0": [(x - 1, y + j) for j in range(width)], "xl": [(x + length, y + j) for j in range(width)],
+              "y0": [(x + i, y - 1) for i in range(length)], "yw": [(x + i, y + width) for i in range(length)]}
+    load = {side: sum(float(top[c]) for c in cells if 0 <= c[0] < size_x and 0 <= c[1] < size_y and heightmap[c] > rest)
+            for side, cells in beside.items()}
+    pushes = []
+    for (a, b), (slack, wall) in zip(geometry.HULL_DIRECTIONS, _reference_slacks(heightmap, dims, x, y, False)):
+        if slack < -1e-6:
+            facing = [side for side, faces in (("x0", a < 0), ("xl", a > 0), ("y0", b < 0), ("yw", b > 0)) if faces]
+            pushes.append(mass * -slack / (wall * sum(load[side] for side in facing)) if wall > 0 else np.inf)
+    return float(max(pushes, default=0.0))
+
+
+def test_wall_push_equals_brute_force_on_random_stacks():
+    # wall_friction's random stacks, each cell's top mass drawn at random (the function reads any map)
+    rng = np.random.default_rng(2)
+    finite = 0
+    for footprint, height in (((1, 1), 2), ((1, 10), 4), ((10, 1), 3), ((9, 10), 5), ((6, 5), 2), ((3, 7), 6)):
+        heightmap = _random_stack(rng)
+        top = np.where(heightmap > 0, rng.uniform(1.0, 10.0, heightmap.shape), 0.0).astype(np.float32)
+        dims, mass = np.array([*footprint, height]), float(rng.uniform(1.0, 10.0))
+        push = np.asarray(geometry.placement_features(jnp.asarray(heightmap, jnp.int32), jnp.asarray(dims, jnp.int32),
+                                                      PAPER_CONFIG, masses=(jnp.float32(mass), jnp.asarray(top))).wall_push)
+        for x in range(26 - dims[0]):
+            for y in range(26 - dims[1]):
+                expected = _reference_wall_push(heightmap, top, mass, dims, x, y)
+                assert push[x, y] == pytest.approx(expected, rel=1e-4, abs=1e-6), (footprint, x, y)
+                finite += 0 < expected < np.inf
+    assert finite > 25

@@ -148,6 +148,31 @@ def test_wall_friction_plane_on_a_hand_built_scene():
     assert np.all(planes[:, 3:, :, 4:] == 0.0)  # off the pallet
 
 
+
+def test_wall_push_plane_on_a_hand_built_scene():
+    # wall_friction's scene, the box 0.5 kg, the tower's box 3 kg and the wall's 1 kg over its 2 cells
+    # beside the box's far side: 5 high, e / z = 1/2, the push 0.5 x 1/2 / 2 kg; 4 high, 1 / 1: twice
+    # that; no wall: infinite (clipped to 1). The masses move this plane only.
+    config = MaskModelConfig(6, 5, 10, features=(8, 8), extra_inputs=("wall_friction", "wall_push"), max_footprint=4)
+    heightmap = np.zeros((3, 6, 5), np.int32)
+    top = np.zeros((3, 6, 5), np.float32)
+    heightmap[:, 0, :2], top[:, 0, :2] = 3, 3.0
+    heightmap[0, 4, :2], heightmap[1, 4, :2], top[:2, 4, :2] = 5, 4, 1.0
+    model = MaskModel(config)
+    masses = mask_model.MassInputs(jnp.full((3,), 0.5), jnp.asarray(top))
+    planes = np.asarray(model.inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 3]] * 3), masses))
+    scale = mask_model.PUSH_SCALE
+    np.testing.assert_allclose(planes[:, 0, 0, 5], [0.125 / scale, 0.25 / scale, 1.0], atol=1e-6)
+    np.testing.assert_allclose(planes[:, 0, 0, 4], [0.5, 1.0, 1.0], atol=1e-6)  # wall_friction, as without masses
+    np.testing.assert_allclose(planes[:, 1, 2, 5], 0.0, atol=1e-6)  # on the floor: the centre is inside
+    heavier = np.asarray(model.inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 3]] * 3),
+                                      mask_model.MassInputs(jnp.full((3,), 1.0), jnp.asarray(top))))
+    np.testing.assert_allclose(heavier[:2, 0, 0, 5], [0.25 / scale, 0.5 / scale], atol=1e-6)
+    np.testing.assert_array_equal(heavier[..., :5], planes[..., :5])
+    with pytest.raises(ValueError, match="read the placed boxes"):
+        model.inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 3]] * 3))
+
+
 def test_extra_input_planes_on_a_hand_built_scene():
     # A 2 x 2 tower 3 high in the corner of a 6 x 5 pallet; a 4 x 2 x 1 box with its corner on (0, 0)
     # rests on the tower (half its base supported, centre at x = 2 on the tower's edge), on (2, 0)
@@ -788,7 +813,7 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert main(["train-mask", "--data", data, "--out", run, "--lr", "0"]) == 2
     assert main([*argv[:4], str(tmp_path / "other"), "--extra-inputs", "height"]) == 2
     assert ("extra_inputs must be distinct names from ['resting', 'ring_slack', 'slack', 'support', 'wall_friction', 'wall_slack', 'box_mass', "
-            "'top_mass', "
+            "'top_mass', 'wall_push', "
             "'top_slack']") in capsys.readouterr().err
     extra_run = str(tmp_path / "run_extra")
     assert main([*argv[:4], extra_run, *argv[5:], "--extra-inputs", "support", "slack", "--augment",
