@@ -16,7 +16,10 @@ that neighbour; `geometry.placement_features`' ring_slack), or, not inside that 
 by wall_slack (`wall_held`: a taller neighbour beside a side the box tips towards, a wall it runs
 into); the wall-held cells off the knife edge are split again by the friction the support's edge
 needs for the wall to hold the box if the wall neither moves nor grips it (`wall_friction`: the
-centre's distance past the edge over the wall's height, `FRICTION_BINS`). Samples whose
+centre's distance past the edge over the wall's height, `FRICTION_BINS`), and by the push of the
+box on those walls over their weight (`wall_push`, `PUSH_BINS`: a light wall slides), with how well
+each of the two sorts the stable cells from the unstable ones where the walls decide (a rank AUC over
+the wall-held cells off the knife edge whose centre is past an edge: 0 < wall_friction). Samples whose
 input the `--exclude-seen` folders hold are dropped, as `mask_iou.py` drops them, so the totals
 match its report.
 
@@ -33,6 +36,8 @@ import json
 import os
 import sys
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # mask_iou, settle_time, run as a script or by path
@@ -40,10 +45,56 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # mask_iou, sett
 import mask_iou  # noqa: E402
 import settle_time  # noqa: E402
 
-from palletjax import dataset, mask_model  # noqa: E402
+from palletjax import dataset, geometry, mask_model  # noqa: E402
 from palletjax.io import atomic_write_json  # noqa: E402
 
 FRICTION_BINS = (0.0, 1e-6, 0.2, 0.3, 0.5, 1.0, np.inf)  # wall_friction's bins: [lo, hi), the last [1, inf]
+PUSH_BINS = (0.0, 1e-6, 0.05, 0.1, 0.2, 0.5, np.inf)  # wall_push's bins, the same way
+
+
+def wall_push_plane(samples: dataset.Samples, height_limit: int, batch_size: int = 512) -> np.ndarray:
+    """(M, L, W) float32: `geometry.PlacementFeatures.wall_push` of each sample at its own masses (the
+    box's and its placed boxes', `mask_model.sample_masses`)."""
+    config = mask_iou.geometry_config(samples, height_limit)
+    masses = mask_model.sample_masses(samples)
+
+    def one(heightmap, dims, box_mass, top_mass):
+        return geometry.placement_features(heightmap, dims, config, with_com=False,
+                                           masses=(box_mass, top_mass)).wall_push
+
+    push = jax.jit(jax.vmap(one))
+    parts = []
+    for begin in range(0, len(samples), batch_size):
+        index = np.minimum(np.arange(begin, begin + batch_size), len(samples) - 1)  # one compiled batch shape
+        parts.append(np.asarray(push(jnp.asarray(samples.heightmap[index]), jnp.asarray(samples.box_dims[index]),
+                                     jnp.asarray(masses.box[index]), jnp.asarray(masses.top[index])))
+                     [: min(batch_size, len(samples) - begin)])
+    return np.concatenate(parts)
+
+
+def rank_auc(score: np.ndarray, positive: np.ndarray) -> float | None:
+    """The probability that a positive's score exceeds a negative's (ties count half; None without
+    both kinds): the Mann-Whitney statistic from average ranks."""
+    score, positive = np.asarray(score, np.float64).ravel(), np.asarray(positive, bool).ravel()
+    count, negatives = int(positive.sum()), int((~positive).sum())
+    if count == 0 or negatives == 0:
+        return None
+    values, inverse, ties = np.unique(score, return_inverse=True, return_counts=True)
+    average_rank = np.cumsum(ties) - (ties - 1) / 2.0  # 1-based rank of each distinct value
+    ranks = average_rank[inverse]
+    return float((ranks[positive].sum() - count * (count + 1) / 2.0) / (count * negatives))
+
+
+def binned(where: np.ndarray, plane: np.ndarray, bins: tuple[float, ...], truth: np.ndarray,
+           masks: dict[str, np.ndarray], name: str) -> list[dict]:
+    """Per bin [lo, hi) of `plane` (the last closed at inf) over the cells `where`: cells, stable, errors."""
+    rows = []
+    for low, high in zip(bins[:-1], bins[1:]):
+        chosen = where & (plane >= low) & ((plane < high) | (high == np.inf))
+        rows.append({f"{name}_from": low, f"{name}_to": None if high == np.inf else high,
+                     "cells": int(chosen.sum()), "stable": int((chosen & truth).sum()),
+                     "errors": {key: int(((mask != truth) & chosen).sum()) for key, mask in masks.items()}})
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,20 +169,23 @@ def main(argv: list[str] | None = None) -> int:
                                            for name, mask in masks.items()}}
                    for kind, where in held.items()}}
     wall_held = held["wall_held"] & ~knife
-    friction = planes["wall_friction"]
-    by_friction = []
-    for low, high in zip(FRICTION_BINS[:-1], FRICTION_BINS[1:]):
-        chosen = wall_held & (friction >= low) & ((friction < high) | (high == np.inf))
-        by_friction.append({"friction_from": low, "friction_to": None if high == np.inf else high,
-                            "cells": int(chosen.sum()), "stable": int((chosen & truth).sum()),
-                            "errors": {name: int(((mask != truth) & chosen).sum()) for name, mask in masks.items()}})
+    friction, push = planes["wall_friction"], wall_push_plane(samples, height_limit)
+    by_friction = binned(wall_held, friction, FRICTION_BINS, truth, masks, "friction")
+    by_push = binned(wall_held, push, PUSH_BINS, truth, masks, "push")
+    tipping = wall_held & (friction > 1e-6)  # the walls decide: the centre is past an edge of the widened hull
+    ranking = [{"friction_below": bound, "cells": int(chosen.sum()), "stable": int((chosen & truth).sum()),
+                # lower is steadier for both: the AUC of the negated plane for the stable class
+                "auc_wall_friction": rank_auc(-friction[chosen], truth[chosen]),
+                "auc_wall_push": rank_auc(-push[chosen], truth[chosen])}
+               for bound, chosen in ((0.5, tipping & (friction < 0.5)), (None, tipping))]
     out = {"data": [os.path.abspath(folder) for folder in args.data], "samples": len(samples),
            "excluded_as_seen": dropped, "runs": [os.path.abspath(run) for run in args.run],
            "oracle_from": os.path.abspath(args.oracle_from), "draws": draws[0], "feasible_cells": int(cells.sum()),
            "simulated_cells": int((cells & samples.simulated).sum()),
            "centre_on_hull_edge_cells": int(edge.sum()),
            **{f"{kind}_cells": int(where.sum()) for kind, where in held.items()}, "table": table,
-           "wall_held_off_the_knife_edge_by_friction": by_friction}
+           "wall_held_off_the_knife_edge_by_friction": by_friction,
+           "wall_held_off_the_knife_edge_by_push": by_push, "wall_held_tipping_ranking": ranking}
     atomic_write_json(args.out, out)
     print(f"{len(samples)} samples, {int(cells.sum())} feasible cells, {int(edge.sum())} with the centre on the hull's edge")
     for group, row in table.items():
@@ -147,6 +201,16 @@ def main(argv: list[str] | None = None) -> int:
         high = "inf" if row["friction_to"] is None else f"{row['friction_to']:g}"
         print(f"  [{row['friction_from']:g}, {high}) cells {row['cells']:5d}  stable {row['stable']:5d}  "
               + ", ".join(f"{name} {count}" for name, count in row["errors"].items()))
+    print("wall-held cells off the knife edge by wall_push:")
+    for row in by_push:
+        high = "inf" if row["push_to"] is None else f"{row['push_to']:g}"
+        print(f"  [{row['push_from']:g}, {high}) cells {row['cells']:5d}  stable {row['stable']:5d}  "
+              + ", ".join(f"{name} {count}" for name, count in row["errors"].items()))
+    for row in ranking:
+        within = "" if row["friction_below"] is None else f", wall_friction under {row['friction_below']:g}"
+        aucs = ", ".join(f"{name} {row[f'auc_{name}']:.3f}" for name in ("wall_friction", "wall_push")
+                         if row[f"auc_{name}"] is not None)
+        print(f"where the walls decide{within}: {row['cells']} cells, {row['stable']} stable; rank AUC {aucs or 'n/a'}")
     print(f"written to {args.out}")
     return 0
 

@@ -58,6 +58,15 @@ def on_knife_edge(stable_count, draws) -> np.ndarray:
     return np.abs(np.asarray(stable_count) / draws - 0.5) <= KNIFE_EDGE + 1e-9
 
 
+def geometry_config(samples: dataset.Samples, height_limit: int) -> EnvConfig:
+    """An EnvConfig for the geometry functions on `samples`: only the grid, H and the footprint bound K
+    (the longest box side among them) matter there."""
+    length, width = samples.grid
+    dims_bound = int(max(samples.box_dims.max(), 1))
+    return EnvConfig(pallet_length=length, pallet_width=width, height_limit=height_limit,
+                     box_sizes=((dims_bound, 1, 1),), box_counts=(1,))
+
+
 def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: int = 512,
                      widened: bool = False) -> dict[str, np.ndarray]:
     """(M, L, W) planes of each sample's (heightmap, oriented box) from one `placement_features` pass:
@@ -67,11 +76,7 @@ def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: in
     ("ring_slack"), its slack with the walls (taller neighbours) on the sides the box would tip
     towards added ("wall_slack"), and the friction its support's edge needs for those walls to hold
     it if they neither move nor grip it ("wall_friction", `geometry.PlacementFeatures.wall_friction`)."""
-    length, width = samples.grid
-    dims_bound = int(max(samples.box_dims.max(), 1))
-    # Only the grid, H and the footprint bound K matter to the geometry functions.
-    config = EnvConfig(pallet_length=length, pallet_width=width, height_limit=height_limit,
-                       box_sizes=((dims_bound, 1, 1),), box_counts=(1,))
+    config = geometry_config(samples, height_limit)
 
     def one(heightmap, dims):
         features = geometry.placement_features(heightmap, dims, config, with_ring=widened, with_wall=widened,

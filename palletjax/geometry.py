@@ -67,10 +67,9 @@ class PlacementFeatures(NamedTuple):
     # float32, per contact cell (`with_push`, given the masses): the most, over the same normals u, of
     # m e_u / (z_u M_u), M_u kg the masses of the boxes topping the taller neighbours beside the sides facing
     # u summed over those cells: the push m g e_u / z_u of the tipping box (m kg) on those walls over their
-    # weight, each wall box counted once per cell it touches the footprint along. A wall slides when the
-    # push passes its floor's friction times its weight, so a light wall gives way where wall_friction
-    # says a fixed one holds (tests/test_physics.py). The sum over contact cells, not over distinct
-    # boxes, is what the held-out labels sort by best (README, "The walls' mass"). 0 and inf as wall_friction.
+    # weight, each wall box counted once per cell it touches the footprint along (a long contact holds
+    # more). A wall slides when the push passes its floor's friction times its weight, so a light wall
+    # gives way where wall_friction says a fixed one holds (tests/test_physics.py). 0 and inf as wall_friction.
     wall_push: jax.Array | None = None
 
 

@@ -173,6 +173,14 @@ def test_wall_push_plane_on_a_hand_built_scene():
         model.inputs(jnp.asarray(heightmap), jnp.array([[4, 2, 3]] * 3))
 
 
+
+def test_rank_auc_counts_the_pairs_a_score_orders():
+    rank_auc = load_experiment("edge_errors").rank_auc
+    assert rank_auc([1.0, 2.0, 3.0], [False, True, True]) == 1.0
+    assert rank_auc([3.0, 2.0, 1.0], [False, True, True]) == 0.0
+    assert rank_auc([1.0, 1.0, 2.0, 0.0], [True, False, True, False]) == pytest.approx(0.875)  # a tie is half
+    assert rank_auc([1.0, 2.0], [True, True]) is None
+
 def test_extra_input_planes_on_a_hand_built_scene():
     # A 2 x 2 tower 3 high in the corner of a 6 x 5 pallet; a 4 x 2 x 1 box with its corner on (0, 0)
     # rests on the tower (half its base supported, centre at x = 2 on the tower's edge), on (2, 0)
@@ -921,6 +929,14 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     assert planes["wall_friction"][1, 0, 2] == pytest.approx(0.5)
     assert next(row for row in bins if row["friction_from"] == 0.5)["cells"] >= 1
     assert sum(row["errors"]["com"] for row in bins) == sum(group["wall_held"]["errors"]["com"] for group in flush_groups)
+    # the same cells by wall_push: these scenes place no boxes (no top masses to weigh the wall), so the
+    # push is the box's 1 kg times e / z; and the ranking covers the wall-held cells the walls decide
+    pushes = report["wall_held_off_the_knife_edge_by_push"]
+    assert sum(row["cells"] for row in pushes) == report["wall_held_cells"]
+    assert edge_errors.wall_push_plane(flush, 8)[1, 0, 2] == pytest.approx(0.5)
+    assert next(row for row in pushes if row["push_from"] == 0.5)["cells"] >= 1
+    ranking = report["wall_held_tipping_ranking"]
+    assert ranking[1]["cells"] == sum(row["cells"] for row in bins if row["friction_from"] > 0) >= 1
 
     # Samples of another pallet height would be normalised wrongly: refused, naming both pallets.
     taller = str(tmp_path / "taller")
