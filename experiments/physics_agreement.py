@@ -595,14 +595,23 @@ def main(argv=None) -> int:
               f"{mjx_seconds:.1f} s); same draws off knife edge {100 * variant['a_same_draws']['off_knife_edge']:.2f} %, "
               f"on it {variant['a_same_draws']['on_knife_edge']}; mean |dP| {variant['b_probability']['mean_abs_dp']:.4f}; "
               f"confident {variant['b_probability']['confident_agreement']}")
-    if args.only:  # few cells: each one's probabilities, for a look at where MJX and C part
-        report["cells_compared"] = [
-            {"pair": int(pair[i]), "group": f"{sources[pair[i]][0]}@{sources[pair[i]][1]}", "x": int(x[i]),
-             "y": int(y[i]), "kind": str(kind[i]), "box": [int(v) for v in np.asarray(dims[pair[i]])],
-             "com_slack": float(slack[pair[i], x[i], y[i]]), "p_reference": float(p_ref[i]),
-             "p_reference_fresh": float(p_fresh[i]), "p_mjx": float(p_mjx[i]),
-             **{f"p_{name}": float(stable[i].mean()) for name, (_, stable, _) in variants.items()}}
-            for i in range(len(pair))]
+    def cell_record(i: int) -> dict:  # one sampled cell's probabilities, for a look at where MJX and C part
+        return {"pair": int(pair[i]), "group": f"{sources[pair[i]][0]}@{sources[pair[i]][1]}", "x": int(x[i]),
+                "y": int(y[i]), "kind": str(kind[i]), "box": [int(v) for v in np.asarray(dims[pair[i]])],
+                "com_slack": float(slack[pair[i], x[i], y[i]]), "p_reference": float(p_ref[i]),
+                "p_reference_fresh": float(p_fresh[i]), "p_mjx": float(p_mjx[i]),
+                **({} if local_same is None else {"p_local_reference": float(local_same[i].mean())}),
+                **{f"p_{name}": float(stable[i].mean()) for name, (_, stable, _) in variants.items()}}
+
+    # (b)'s misses, whatever the sample's size: the simulated cells where the reference is confident and
+    # MJX's probability is on the other side of 1/2 (`probability_agreement`)
+    confident = (p_ref <= 0.1) | (p_ref >= 0.9)
+    missed = sim & confident & ((p_mjx >= 0.5) != (p_ref >= 0.5))
+    report["confident_misses"] = [cell_record(i) for i in np.nonzero(missed)[0]]
+    for miss in report["confident_misses"]:
+        print(f"  confident miss: {miss}")
+    if args.only:  # few cells: each one's probabilities
+        report["cells_compared"] = [cell_record(i) for i in range(len(pair))]
         parted = [c for c in report["cells_compared"] if abs(c["p_mjx"] - c["p_reference"]) > 0.1]
         for c in parted:
             print(f"  |dP| > 0.1: {c}")
