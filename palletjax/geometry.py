@@ -64,7 +64,7 @@ class PlacementFeatures(NamedTuple):
     # tests/test_physics.py); 0 where the centre is inside along every u, inf where it is past along
     # some u that no wall faces
     wall_friction: jax.Array | None = None
-    # float32, per contact cell (`with_push`, given the masses): the most, over the same normals u, of
+    # float32, per contact cell (given `masses`): the most, over the same normals u, of
     # m e_u / (z_u M_u), M_u kg the masses of the boxes topping the taller neighbours beside the sides facing
     # u summed over those cells: the push m g e_u / z_u of the tipping box (m kg) on those walls over their
     # weight, each wall box counted once per cell it touches the footprint along (a long contact holds
