@@ -36,8 +36,6 @@ import json
 import os
 import sys
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # mask_iou, settle_time, run as a script or by path
@@ -45,31 +43,11 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # mask_iou, sett
 import mask_iou  # noqa: E402
 import settle_time  # noqa: E402
 
-from palletjax import dataset, geometry, mask_model  # noqa: E402
+from palletjax import dataset, mask_model  # noqa: E402
 from palletjax.io import atomic_write_json  # noqa: E402
 
 FRICTION_BINS = (0.0, 1e-6, 0.2, 0.3, 0.5, 1.0, np.inf)  # wall_friction's bins: [lo, hi), the last [1, inf]
 PUSH_BINS = (0.0, 1e-6, 0.05, 0.1, 0.2, 0.5, np.inf)  # wall_push's bins, the same way
-
-
-def wall_push_plane(samples: dataset.Samples, height_limit: int, batch_size: int = 512) -> np.ndarray:
-    """(M, L, W) float32: `geometry.PlacementFeatures.wall_push` of each sample at its own masses (the
-    box's and its placed boxes', `mask_model.sample_masses`)."""
-    config = mask_iou.geometry_config(samples, height_limit)
-    masses = mask_model.sample_masses(samples)
-
-    def one(heightmap, dims, box_mass, top_mass):
-        return geometry.placement_features(heightmap, dims, config, with_com=False,
-                                           masses=(box_mass, top_mass)).wall_push
-
-    push = jax.jit(jax.vmap(one))
-    parts = []
-    for begin in range(0, len(samples), batch_size):
-        index = np.minimum(np.arange(begin, begin + batch_size), len(samples) - 1)  # one compiled batch shape
-        parts.append(np.asarray(push(jnp.asarray(samples.heightmap[index]), jnp.asarray(samples.box_dims[index]),
-                                     jnp.asarray(masses.box[index]), jnp.asarray(masses.top[index])))
-                     [: min(batch_size, len(samples) - begin)])
-    return np.concatenate(parts)
 
 
 def rank_auc(score: np.ndarray, positive: np.ndarray) -> float | None:
@@ -133,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
               "none are reported", file=sys.stderr)
 
     height_limit = int(report["height_limit"])
-    planes = mask_iou.placement_planes(samples, height_limit, widened=True)  # one geometry pass: CoM mask, slacks
+    planes = mask_iou.placement_planes(samples, height_limit, widened=True,  # one geometry pass: CoM mask,
+                                       masses=mask_model.sample_masses(samples))  # slacks, friction, push
     cells = samples.geometric
     truth = samples.probability >= 0.5
     stable_count = np.rint(samples.probability * draws[0]).astype(int)
@@ -169,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
                                            for name, mask in masks.items()}}
                    for kind, where in held.items()}}
     wall_held = held["wall_held"] & ~knife
-    friction, push = planes["wall_friction"], wall_push_plane(samples, height_limit)
+    friction, push = planes["wall_friction"], planes["wall_push"]
     by_friction = binned(wall_held, friction, FRICTION_BINS, truth, masks, "friction")
     by_push = binned(wall_held, push, PUSH_BINS, truth, masks, "push")
     tipping = wall_held & (friction > 1e-6)  # the walls decide: the centre is past an edge of the widened hull

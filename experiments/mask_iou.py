@@ -68,30 +68,37 @@ def geometry_config(samples: dataset.Samples, height_limit: int) -> EnvConfig:
 
 
 def placement_planes(samples: dataset.Samples, height_limit: int, batch_size: int = 512,
-                     widened: bool = False) -> dict[str, np.ndarray]:
+                     widened: bool = False, masses: mask_model.MassInputs | None = None) -> dict[str, np.ndarray]:
     """(M, L, W) planes of each sample's (heightmap, oriented box) from one `placement_features` pass:
     the support-rule and CoM masks (bool) and the centre's distance inside its support hull
     ("com_slack", float32 in; 0 exactly on its edge); with `widened` (two more boundary passes) also
     inside that hull widened by the footprint's edges flush with a neighbour at the resting height
     ("ring_slack"), its slack with the walls (taller neighbours) on the sides the box would tip
     towards added ("wall_slack"), and the friction its support's edge needs for those walls to hold
-    it if they neither move nor grip it ("wall_friction", `geometry.PlacementFeatures.wall_friction`)."""
+    it if they neither move nor grip it ("wall_friction", `geometry.PlacementFeatures.wall_friction`);
+    given the samples' `masses` (`mask_model.sample_masses`) also the push of the box on those walls
+    over their weight ("wall_push", `geometry.PlacementFeatures.wall_push`), in the same pass."""
     config = geometry_config(samples, height_limit)
+    pushed = masses is not None
 
-    def one(heightmap, dims):
+    def one(heightmap, dims, weights):
         features = geometry.placement_features(heightmap, dims, config, with_ring=widened, with_wall=widened,
-                                               with_friction=widened)
+                                               with_friction=widened, masses=weights)
         return (geometry.support_rule(features, dims), features.com_inside & features.geometric,
                 features.com_slack,
-                *((features.ring_slack, features.wall_slack, features.wall_friction) if widened else ()))
+                *((features.ring_slack, features.wall_slack, features.wall_friction) if widened else ()),
+                *((features.wall_push,) if pushed else ()))
 
     planes = jax.jit(jax.vmap(one))
     parts = {"support": [], "com": [], "com_slack": [],
-             **({"ring_slack": [], "wall_slack": [], "wall_friction": []} if widened else {})}
+             **({"ring_slack": [], "wall_slack": [], "wall_friction": []} if widened else {}),
+             **({"wall_push": []} if pushed else {})}
     for begin in range(0, len(samples), batch_size):
         index = np.minimum(np.arange(begin, begin + batch_size), len(samples) - 1)
         keep = min(batch_size, len(samples) - begin)
-        for name, plane in zip(parts, planes(jnp.asarray(samples.heightmap[index]), jnp.asarray(samples.box_dims[index]))):
+        weights = (jnp.asarray(masses.box[index]), jnp.asarray(masses.top[index])) if pushed else None
+        for name, plane in zip(parts, planes(jnp.asarray(samples.heightmap[index]), jnp.asarray(samples.box_dims[index]),
+                                             weights)):
             parts[name].append(np.asarray(plane)[:keep])
     return {name: np.concatenate(chunks) for name, chunks in parts.items()}
 

@@ -124,13 +124,19 @@ def classification(predicted: np.ndarray, truth: np.ndarray, weight: np.ndarray 
     }
 
 
+def confident(p: np.ndarray) -> np.ndarray:
+    """bool: the cells whose stability probability is confident, P <= 0.1 or >= 0.9."""
+    return (p <= 0.1) | (p >= 0.9)
+
+
 def probability_agreement(p_a: np.ndarray, p_b: np.ndarray) -> dict:
-    """Mean |dP|, and hard agreement on cells where b is confident (P <= 0.1 or >= 0.9)."""
-    confident = (p_b <= 0.1) | (p_b >= 0.9)
+    """Mean |dP|, and hard agreement on cells where b is `confident`."""
+    confident_b = confident(p_b)
     return {
         "mean_abs_dp": float(np.mean(np.abs(p_a - p_b))),
-        "confident_cells": int(confident.sum()),
-        "confident_agreement": float(np.mean((p_a[confident] >= 0.5) == (p_b[confident] >= 0.5))) if confident.any() else None,
+        "confident_cells": int(confident_b.sum()),
+        "confident_agreement": float(np.mean((p_a[confident_b] >= 0.5) == (p_b[confident_b] >= 0.5)))
+        if confident_b.any() else None,
     }
 
 
@@ -172,11 +178,11 @@ def _weighted(values: list[float | None], weights: list[int]) -> float | None:
 
 def _pool_probability(parts: list[dict], cells: list[int]) -> dict:
     """Pools `probability_agreement` dicts: mean |dP| weighted by cells, confident counts added."""
-    confident = [part["confident_cells"] for part in parts]
-    agreeing = [round((part["confident_agreement"] or 0.0) * n) for part, n in zip(parts, confident)]
+    counts = [part["confident_cells"] for part in parts]
+    agreeing = [round((part["confident_agreement"] or 0.0) * n) for part, n in zip(parts, counts)]
     return {"mean_abs_dp": _weighted([part["mean_abs_dp"] for part in parts], cells),
-            "confident_cells": sum(confident), "confident_agreeing": sum(agreeing),
-            "confident_agreement": sum(agreeing) / sum(confident) if sum(confident) else None}
+            "confident_cells": sum(counts), "confident_agreeing": sum(agreeing),
+            "confident_agreement": sum(agreeing) / sum(counts) if sum(counts) else None}
 
 
 def pool_reports(reports: list[dict], names: list[str]) -> dict:
@@ -605,8 +611,7 @@ def main(argv=None) -> int:
 
     # (b)'s misses, whatever the sample's size: the simulated cells where the reference is confident and
     # MJX's probability is on the other side of 1/2 (`probability_agreement`)
-    confident = (p_ref <= 0.1) | (p_ref >= 0.9)
-    missed = sim & confident & ((p_mjx >= 0.5) != (p_ref >= 0.5))
+    missed = sim & confident(p_ref) & ((p_mjx >= 0.5) != (p_ref >= 0.5))
     report["confident_misses"] = [cell_record(i) for i in np.nonzero(missed)[0]]
     for miss in report["confident_misses"]:
         print(f"  confident miss: {miss}")

@@ -158,6 +158,11 @@ class MaskModelConfig:
         return tuple(name for name in self.extra_inputs if name in EXTRA_INPUTS or name in GEOMETRY_MASS_INPUTS)
 
     @property
+    def geometry_reads_masses(self) -> bool:
+        """Whether a geometry plane (GEOMETRY_MASS_INPUTS) needs the masses in its `placement_features` pass."""
+        return any(name in GEOMETRY_MASS_INPUTS for name in self.extra_inputs)
+
+    @property
     def uses_masses(self) -> bool:
         """Whether the network reads the placed boxes (their masses or support): every call then needs
         `MassInputs`."""
@@ -290,11 +295,9 @@ class MaskModel:
                 raise ValueError(f"masses must be MassInputs(box {heightmaps.shape[:1]}, top {tuple(heightmaps.shape)}), "
                                  f"got box {tuple(masses.box.shape)}, top {tuple(masses.top.shape)}")
         if config.geometry_inputs:
-            if any(name in GEOMETRY_MASS_INPUTS for name in config.geometry_inputs):
-                box_mass, top_mass = jnp.asarray(masses.box, jnp.float32), jnp.asarray(masses.top, jnp.float32)
-            else:  # unread: planes of the geometry alone
-                box_mass, top_mass = jnp.zeros(heightmaps.shape[:1], jnp.float32), jnp.zeros(heightmaps.shape, jnp.float32)
-            geometric = jax.vmap(self._extra_planes)(heightmaps, boxes, box_mass, top_mass)
+            weights = ((jnp.asarray(masses.box, jnp.float32), jnp.asarray(masses.top, jnp.float32))
+                       if config.geometry_reads_masses else None)
+            geometric = jax.vmap(self._extra_planes)(heightmaps, boxes, weights)
             geometric = jnp.pad(geometric, (*pad, (0, 0)))  # 0 off the pallet
             extra.update({name: geometric[..., i] for i, name in enumerate(config.geometry_inputs)})
         if config.uses_masses:
@@ -311,19 +314,18 @@ class MaskModel:
         planes.extend(extra[name][..., None] for name in config.extra_inputs)
         return jnp.concatenate(planes, axis=-1)
 
-    def _extra_planes(self, heightmap: jax.Array, box: jax.Array, box_mass: jax.Array,
-                      top_mass: jax.Array) -> jax.Array:
-        """(L, W) heights, (3,) oriented dims, () kg and (L, W) kg masses (read only by GEOMETRY_MASS_INPUTS)
-        -> (L, W, E) float32 planes named by `geometry_inputs`."""
+    def _extra_planes(self, heightmap: jax.Array, box: jax.Array,
+                      masses: tuple[jax.Array, jax.Array] | None) -> jax.Array:
+        """(L, W) heights, (3,) oriented dims and, for GEOMETRY_MASS_INPUTS, the masses (box () kg, top
+        (L, W) kg) -> (L, W, E) float32 planes named by `geometry_inputs`."""
         config = self.config
         box = box.astype(jnp.int32)
-        push = "wall_push" in config.extra_inputs
         features = geometry.placement_features(heightmap.astype(jnp.int32), box, config.geometry_config(),
                                                with_com="slack" in config.extra_inputs,
                                                with_ring="ring_slack" in config.extra_inputs,
                                                with_wall="wall_slack" in config.extra_inputs,
                                                with_friction="wall_friction" in config.extra_inputs,
-                                               masses=(box_mass, top_mass) if push else None)
+                                               masses=masses)
         area = (box[0] * box[1]).astype(jnp.float32)
         planes = {
             "support": lambda: features.support_count.astype(jnp.float32) / jnp.maximum(area, 1.0),

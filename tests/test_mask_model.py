@@ -933,7 +933,9 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     # push is the box's 1 kg times e / z; and the ranking covers the wall-held cells the walls decide
     pushes = report["wall_held_off_the_knife_edge_by_push"]
     assert sum(row["cells"] for row in pushes) == report["wall_held_cells"]
-    assert edge_errors.wall_push_plane(flush, 8)[1, 0, 2] == pytest.approx(0.5)
+    pushed = mask_iou.placement_planes(flush, 8, widened=True, masses=mask_model.sample_masses(flush))
+    assert pushed["wall_push"][1, 0, 2] == pytest.approx(0.5)
+    assert all(np.array_equal(pushed[name], plane) for name, plane in planes.items())  # the rest as without
     assert next(row for row in pushes if row["push_from"] == 0.5)["cells"] >= 1
     ranking = report["wall_held_tipping_ranking"]
     assert ranking[1]["cells"] == sum(row["cells"] for row in bins if row["friction_from"] > 0) >= 1
