@@ -36,6 +36,19 @@ def _check_engine(args: argparse.Namespace) -> None:
         _check_ranges(args, {"devices": (1, len(jax.devices()))})  # the accelerators visible
 
 
+def _check_distributed(args: argparse.Namespace) -> None:
+    """collect's multi-host flags: only with --distributed, and --num-processes with --process-id in range."""
+    given = [f"--{name.replace('_', '-')}" for name in ("coordinator", "num_processes", "process_id")
+             if getattr(args, name) is not None]
+    if given and not args.distributed:
+        raise ValueError(f"{', '.join(given)} need --distributed (one process per host)")
+    if (args.num_processes is None) != (args.process_id is None):
+        raise ValueError("--num-processes and --process-id go together (each host its own id in "
+                         "0..num-processes - 1); leave both out under SLURM or Open MPI")
+    if args.num_processes is not None:
+        _check_ranges(args, {"num_processes": (1, None), "process_id": (0, args.num_processes - 1)})
+
+
 def _engine_workers(args: argparse.Namespace) -> int:
     """--engine c's processes: --workers, or every CPU core this process may use."""
     from palletjax.physics import usable_cores
@@ -192,6 +205,7 @@ def collect(args: argparse.Namespace) -> int:
     _check_ranges(args, {"states": (1, None), "draws": (1, None), "iteration": INT32_RANGE, "seed": SEED_RANGE,
                          "episodes_per_batch": (1, None), "states_per_episode": (1, None)})
     _check_engine(args)
+    _check_distributed(args)
     orientations = _parse_orientations(args.orientations)
     config = _env_config(args)
 
@@ -199,9 +213,11 @@ def collect(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     if args.distributed:
-        # Several hosts: the cluster (SLURM, Open MPI, or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
-        # JAX_PROCESS_ID) names the coordinator; every process then runs the same collection.
-        jax.distributed.initialize()
+        # Several hosts, one process each: SLURM or Open MPI name the coordinator and the processes
+        # themselves; elsewhere --coordinator (or JAX_COORDINATOR_ADDRESS), --num-processes and
+        # --process-id do. Every process then runs the same collection.
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
 
     from palletjax import dataset
     from palletjax.env import Palletization
@@ -471,6 +487,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_engine_arguments(collect_parser)
     collect_parser.add_argument("--distributed", action="store_true",
                                 help="call jax.distributed.initialize() first: one process per host")
+    collect_parser.add_argument("--coordinator", default=None,
+                                help="with --distributed: process 0's HOST:PORT (default: the cluster's, "
+                                     "or JAX_COORDINATOR_ADDRESS)")
+    collect_parser.add_argument("--num-processes", type=int, default=None,
+                                help="with --distributed: how many processes (hosts) run the collection")
+    collect_parser.add_argument("--process-id", type=int, default=None,
+                                help="with --distributed: this process's id, 0..num-processes - 1")
     _add_env_arguments(collect_parser)
     collect_parser.set_defaults(handler=collect)
 
