@@ -41,7 +41,7 @@ def _check_distributed(args: argparse.Namespace) -> None:
     given = [f"--{name.replace('_', '-')}" for name in ("coordinator", "num_processes", "process_id")
              if getattr(args, name) is not None]
     if given and not args.distributed:
-        raise ValueError(f"{', '.join(given)} need --distributed (one process per host)")
+        raise ValueError(f"{', '.join(given)}: only with --distributed (one process per host)")
     if (args.num_processes is None) != (args.process_id is None):
         raise ValueError("--num-processes and --process-id go together (each host its own id in "
                          "0..num-processes - 1); leave both out under SLURM or Open MPI")

@@ -65,7 +65,7 @@ def test_evaluate_writes_a_report_and_a_picture(tmp_path, capsys):
         (["relabel", "--data", "a", "--out", "b", "--engine", "c", "--devices", "1"], "--devices is for --engine mjx"),
         (["collect", "--out", "unused", "--workers", "2"], "--workers is for --engine c"),
         (["collect", "--out", "unused", "--devices", "0"], "--devices must be in 1.."),
-        (["collect", "--out", "unused", "--num-processes", "2", "--process-id", "0"], "need --distributed"),
+        (["collect", "--out", "unused", "--num-processes", "2", "--process-id", "0"], "only with --distributed"),
         (["collect", "--out", "unused", "--distributed", "--num-processes", "2"], "--num-processes and --process-id go together"),
         (["collect", "--out", "unused", "--distributed", "--num-processes", "2", "--process-id", "2"],
          "--process-id must be in 0..1, got 2"),
