@@ -121,11 +121,29 @@ def main(argv=None) -> int:
     parser.add_argument("--skip-reference", action="store_true", help="no C MuJoCo pool")
     parser.add_argument("--out", default=None, help="JSON, rewritten after every row")
     args = parser.parse_args(argv)
-    if args.batches < 1 or args.pairs < 1 or min(args.chunks) < 1 or min(args.draws) < 1:
-        raise SystemExit("--batches, --pairs, --chunks and --draws must be >= 1")
+    if args.batches < 1 or args.pairs < 1 or min(args.chunks) < 1 or min(args.draws) < 1 or args.episodes < 1:
+        raise SystemExit("--batches, --pairs, --chunks, --draws and --episodes must be >= 1")
+    if not args.skip_reference and (args.workers < 1 or args.reference_cells < 1):  # no silent skip
+        raise SystemExit(f"--workers and --reference-cells must be >= 1 for the C pool, got {args.workers} and "
+                         f"{args.reference_cells}; --skip-reference leaves the pool out")
+    env_config = EnvConfig(buffer_size=5)
+    outside = [level for level in args.fill_levels if not 0 <= level < env_config.num_boxes]
+    if outside:
+        raise SystemExit(f"--fill-levels must be in 0..{env_config.num_boxes - 1} (boxes placed), got {outside}")
+    try:  # every config the rows run, before the rollouts that draw the states
+        for draws in args.draws:
+            for chunk in args.chunks:
+                physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, settle_time=args.settle_time,
+                                      free_tiers=physics.default_tiers(args.max_free), num_draws=draws,
+                                      contacts_per_free_body=args.contacts_per_free_body,
+                                      max_rollouts_per_call=chunk)
+    except ValueError as error:
+        raise SystemExit(f"--draws / --chunks / --max-free / --max-static / --settle-time / "
+                         f"--contacts-per-free-body: {error}")
+    if args.out is not None and os.path.isdir(args.out):
+        raise SystemExit(f"--out {args.out} is a folder: name a file")
 
     device = jax.devices()[0]
-    env_config = EnvConfig(buffer_size=5)
     env = Palletization(env_config)
     planner = make_planner("dbl", env_config)
     key = jax.random.key(0)
@@ -228,7 +246,7 @@ def main(argv=None) -> int:
         if whole and exit_rows:
             report.setdefault("early_exit_speedup", {})[str(level)] = (
                 exit_rows[0]["rollouts_per_s"] / whole[0]["rollouts_per_s"])
-        if args.workers > 0 and args.reference_cells > 0 and not args.skip_reference:
+        if not args.skip_reference:
             plan = labellers[next(iter(labellers))].plan(chosen, dims)
             ref = reference_rate(chosen, dims, masses, plan, env_config, base, params, args.workers,
                                  args.reference_cells, jax.random.key(3))

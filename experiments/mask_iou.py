@@ -424,6 +424,16 @@ def main(argv: list[str] | None = None) -> int:
     if len(args.out) != len(args.run) or len(args.picture) not in (0, len(args.run)):
         raise SystemExit(f"--out needs one path per --run ({len(args.run)}), got {len(args.out)}; "
                          f"--picture none or one per run, got {len(args.picture)}")
+    if args.validation_fraction is not None and not 0.0 <= args.validation_fraction < 1.0:
+        raise SystemExit(f"--validation-fraction must be in [0, 1), got {args.validation_fraction}")
+    if not 0 <= args.seed < 2**32:  # jax.random.key reads a seed modulo 2**32
+        raise SystemExit(f"--seed must be in 0..{2**32 - 1}, got {args.seed}")
+    missing = [run for run in args.run if not os.path.isdir(run)]
+    if missing:
+        raise SystemExit(f"--run: no such run folder: {' '.join(missing)}")
+    folders = [path for path in [*args.out, *args.picture] if os.path.isdir(path)]
+    if folders:
+        raise SystemExit(f"--out and --picture name files, got folders: {' '.join(folders)}")
     if args.symmetries and args.views is not None:
         raise SystemExit(f"--symmetries is --views symmetric: give one of them, got --views {' '.join(args.views)}")
     asked = ["symmetric"] if args.symmetries else args.views or ["plain"]
@@ -441,6 +451,11 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"the runs were trained with validation fractions {sorted(fractions)}: "
                              "give --validation-fraction, or score them apart")
         (fraction,) = fractions
+    elif args.split != "all":  # another fraction than the runs' would call some of their training episodes validation
+        trained = {float(saved.get("extra", {}).get("validation_fraction", 0.1)) for _, _, saved in loaded}
+        if trained != {fraction}:
+            raise SystemExit(f"--validation-fraction {fraction}: the runs were trained with {sorted(trained)}, so "
+                             f"--split {args.split} would not be their split")
     reference = prepare(args.data, args.split, fraction, loaded[0][0].config.height_limit, args.exclude_seen,
                         args.max_samples, args.seed)
     # Every run's plain scores before any averaged ones (8 forward passes a sample).

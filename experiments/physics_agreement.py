@@ -63,6 +63,8 @@ from palletjax.io import atomic_write_json
 from palletjax.rollout import first_buffer_box, states_at_fill_levels
 from palletjax.types import EnvConfig
 
+PLANNERS = ("random", "dbl", "hm")  # the planners whose visited states are sampled, in this order
+
 
 def sample_pairs(seed: int, episodes: int, fill_levels: tuple[int, ...], env_config: EnvConfig):
     """A sample's (state, box) pairs: rollouts of each planner, their states at each fill level, each
@@ -72,7 +74,7 @@ def sample_pairs(seed: int, episodes: int, fill_levels: tuple[int, ...], env_con
     """
     env, key = Palletization(env_config), jax.random.key(seed)
     collected, sources = [], []
-    for index, name in enumerate(("random", "dbl", "hm")):
+    for index, name in enumerate(PLANNERS):
         planner = make_planner(name, env_config)
         states, fills = states_at_fill_levels(env, planner, jax.random.fold_in(key, index), episodes, fill_levels)
         collected.append(states)
@@ -339,6 +341,33 @@ def pool_main(paths: list[str], out: str | None) -> int:
     return 0
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    """Every flag of a sampling run in range, and the configs built, before any rollout or compilation."""
+    num_boxes = EnvConfig().num_boxes
+    for name, low, high in (("episodes", 1, None), ("cells", 1, None), ("shortcut_cells", 0, None),
+                            ("workers", 1, 1024), ("seed", 0, 2**32 - 1)):  # a key reads a seed modulo 2**32
+        value = getattr(args, name)
+        if value < low or (high is not None and value > high):
+            allowed = f">= {low}" if high is None else f"in {low}..{high}"
+            raise SystemExit(f"--{name.replace('_', '-')} must be {allowed}, got {value}")
+    outside = [level for level in args.fill_levels if not 0 <= level < num_boxes]
+    if outside:  # a state with every box placed has no box left to label
+        raise SystemExit(f"--fill-levels must be in 0..{num_boxes - 1} (boxes placed), got {outside}")
+    for text in args.only or []:
+        planner, _, level = text.partition("@")
+        if planner not in PLANNERS or not level.isdigit() or int(level) not in args.fill_levels:
+            raise SystemExit(f"--only {text!r}: PLANNER@FILL with a planner of {list(PLANNERS)} and a level of "
+                             f"--fill-levels {args.fill_levels}")
+    try:
+        EnvConfig(buffer_size=args.buffer)
+        physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, num_draws=args.draws,
+                              free_tiers=physics.default_tiers(args.max_free))
+    except ValueError as error:
+        raise SystemExit(f"--buffer / --max-free / --max-static / --draws: {error}") from None
+    if args.out is not None and os.path.isdir(args.out):
+        raise SystemExit(f"--out {args.out} is a folder: name a file")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=32, help="episodes per planner")
@@ -371,6 +400,7 @@ def main(argv=None) -> int:
         if given:
             raise SystemExit(f"--pool runs no physics: drop {', '.join('--' + n.replace('_', '-') for n in given)}")
         return pool_main(args.pool, args.out)
+    check_arguments(args)
     config = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, num_draws=args.draws,
                                    free_tiers=physics.default_tiers(args.max_free),
                                    skip_floor=True)
@@ -559,7 +589,7 @@ def main(argv=None) -> int:
         }
     source_name = np.asarray([sources[p][0] for p in pair])
     source_fill = np.asarray([sources[p][1] for p in pair])
-    for name in ("random", "dbl", "hm"):
+    for name in PLANNERS:
         for level in args.fill_levels:
             rows = sim & (source_name == name) & (source_fill == level)
             if rows.any():

@@ -22,6 +22,30 @@ def _check_ranges(args: argparse.Namespace, ranges: dict[str, tuple[int, int | N
             raise ValueError(f"--{name.replace('_', '-')} must be {allowed}, got {value}")
 
 
+def _check_folder(flag: str, path: str) -> None:
+    """A folder flag (a dataset or run written into): absent, or a folder, not a file (raised before any work)."""
+    import os
+
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"{flag} {path} exists and is not a folder")
+
+
+def _check_file(flag: str, path: str | None) -> None:
+    """A report flag (a file written at the end): not a folder, and under a folder that is, or can be made,
+    writable, so a long run does not fail at its last step."""
+    import os
+
+    if path is None:
+        return
+    if os.path.isdir(path):
+        raise ValueError(f"{flag} {path} is a folder: name a file")
+    parent = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent):  # atomic writes make the missing folders
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent) or not os.access(parent, os.W_OK):
+        raise ValueError(f"{flag} {path}: {parent} is not a writable folder")
+
+
 def _check_engine(args: argparse.Namespace) -> None:
     """--engine's own flags: --workers for C MuJoCo, --devices for MJX (raised before any physics)."""
     if args.workers is not None:
@@ -42,6 +66,8 @@ def _check_distributed(args: argparse.Namespace) -> None:
              if getattr(args, name) is not None]
     if given and not args.distributed:
         raise ValueError(f"{', '.join(given)}: only with --distributed (one process per host)")
+    if args.distributed and args.devices is not None:  # counting devices would start JAX before initialize()
+        raise ValueError("--devices: not with --distributed, which labels on every device of every host")
     if (args.num_processes is None) != (args.process_id is None):
         raise ValueError("--num-processes and --process-id go together (each host its own id in "
                          "0..num-processes - 1); leave both out under SLURM or Open MPI")
@@ -118,6 +144,8 @@ def _env_config(args: argparse.Namespace):
 def evaluate(args: argparse.Namespace) -> int:
     """Run a planner for a number of episodes and report utilisation."""
     _check_ranges(args, {"episodes": (1, None), "batch": (1, None), "seed": SEED_RANGE})
+    _check_file("--json", args.json)
+    _check_file("--render", args.render)
     config = _env_config(args)  # validates before anything is traced
 
     import jax
@@ -204,8 +232,10 @@ def collect(args: argparse.Namespace) -> int:
     """Run a planner, physics-label the buffered boxes of uniformly sampled visited states, append to a dataset."""
     _check_ranges(args, {"states": (1, None), "draws": (1, None), "iteration": INT32_RANGE, "seed": SEED_RANGE,
                          "episodes_per_batch": (1, None), "states_per_episode": (1, None)})
-    _check_engine(args)
     _check_distributed(args)
+    _check_engine(args)
+    _check_folder("--out", args.out)
+    _check_file("--json", args.json)
     orientations = _parse_orientations(args.orientations)
     config = _env_config(args)
 
@@ -255,6 +285,8 @@ def collect(args: argparse.Namespace) -> int:
     start, written = time.perf_counter(), [0]
 
     def write(batch: int, samples) -> None:  # each labelled batch appended at once: a kill loses only the one in flight
+        if jax.process_index() != 0:  # several hosts label together; process 0 alone writes the dataset
+            return
         written[0] += store.append(samples, config, {**meta, "batch": batch,
                                                      "seconds_since_start": time.perf_counter() - start})
 
@@ -284,7 +316,7 @@ def collect(args: argparse.Namespace) -> int:
     print(f"  labelling      {summary['samples_per_second']:.1f} samples/s, {summary['rollouts_per_second']:.0f} "
           f"rollouts/s ({summary['simulated_cells']} cells x {physics_config.num_draws} draws in {elapsed:.1f} s, "
           f"{device})")
-    if args.json:
+    if args.json and jax.process_index() == 0:
         atomic_write_json(args.json, {**summary, **meta})
     return 0
 
@@ -297,6 +329,10 @@ def relabel(args: argparse.Namespace) -> int:
     _check_engine(args)
     if os.path.abspath(args.data) == os.path.abspath(args.out):
         raise ValueError("--out must be another folder than --data (a relabelled sample has the same identity)")
+    if not os.path.isdir(args.data):
+        raise ValueError(f"--data {args.data} is not a folder (a dataset written by `collect`)")
+    _check_folder("--out", args.out)
+    _check_file("--json", args.json)
 
     import jax
     from tqdm import tqdm
@@ -392,15 +428,27 @@ def train_mask(args: argparse.Namespace) -> int:
     """Train the U-Net mask on a dataset's train split, early-stopping on validation IoU without ties (or
     --select-on); resumes from --out."""
     _check_ranges(args, {"epochs": (1, None), "batch_size": (1, None), "patience": (1, None), "seed": SEED_RANGE})
-    if not args.lr > 0:
-        raise ValueError(f"--lr must be > 0, got {args.lr}")
+    if not 0 < args.lr < float("inf"):
+        raise ValueError(f"--lr must be finite and > 0, got {args.lr}")
+    if not 0 < args.positive_weight < float("inf"):
+        raise ValueError(f"--positive-weight must be finite and > 0, got {args.positive_weight}")
     if not 0.0 <= args.validation_fraction < 1.0:
         raise ValueError(f"--validation-fraction must be in [0, 1), got {args.validation_fraction}")
+    _check_folder("--out", args.out)
 
     import os
 
     from palletjax import dataset, mask_model
     from palletjax.io import atomic_write_json
+
+    try:  # the network's flags, checked before the data is read (the grid and H come from the data)
+        mask_model.MaskModelConfig(features=tuple(args.features), extra_inputs=tuple(args.extra_inputs))
+    except ValueError as error:
+        raise ValueError(f"--features / --extra-inputs: {error}") from None
+    train_config = mask_model.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr,
+                                          patience=args.patience, positive_weight=args.positive_weight,
+                                          seed=args.seed, augment=args.augment, lr_schedule=args.lr_schedule,
+                                          select_on=args.select_on)
 
     try:  # several folders: their samples pooled
         samples, height_limit = dataset.load_folders(args.data)
@@ -418,10 +466,6 @@ def train_mask(args: argparse.Namespace) -> int:
                                               # model can mask every orientation of its boxes
                                               max_footprint=min(int(samples.box_dims.max()), max(length, width))
                                               if args.extra_inputs else None)
-    train_config = mask_model.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr,
-                                          patience=args.patience, positive_weight=args.positive_weight,
-                                          seed=args.seed, augment=args.augment, lr_schedule=args.lr_schedule,
-                                          select_on=args.select_on)
     print(f"data={' '.join(args.data)}: {len(train_samples)} train / {len(validation_samples)} validation samples "
           f"(split by episode; {shared} validation samples whose input training holds dropped), "
           f"grid {length}x{width}, H={model_config.height_limit}")

@@ -97,7 +97,7 @@ LR_FLOOR = 0.01  # a cosine schedule's last learning rate, as a fraction of the 
 # (`finalize_metrics`), or the validation BCE against the soft targets (unweighted, as
 # `finalize_metrics` gives it, whatever TrainConfig.positive_weight). The default is the IoU without
 # ties: with labels of an even number of draws a tie (2 stable draws of 4) counts as stable, so IoU
-# rewards an epoch that leans to stable (README, "The boxes' masses": 2.7 % of the validation cells
+# rewards an epoch that leans to stable (docs/results/learned_mask.md, "The boxes' masses": 2.7 % of the validation cells
 # moved the kept epoch to one with 4x the held-out false-stable rate); with single-draw labels, which
 # have no ties, the two are the same.
 SELECT_ON = ("decided_iou", "iou", "loss")
@@ -600,10 +600,10 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise ValueError(f"TrainConfig.{name} must be an integer >= {low}, got {value!r}")
-        if not self.learning_rate > 0:
-            raise ValueError(f"TrainConfig.learning_rate must be > 0, got {self.learning_rate!r}")
-        if not self.positive_weight > 0:
-            raise ValueError(f"TrainConfig.positive_weight must be > 0, got {self.positive_weight!r}")
+        if not 0 < self.learning_rate < math.inf:  # nan and inf too: either trains to a NaN loss
+            raise ValueError(f"TrainConfig.learning_rate must be finite and > 0, got {self.learning_rate!r}")
+        if not 0 < self.positive_weight < math.inf:
+            raise ValueError(f"TrainConfig.positive_weight must be finite and > 0, got {self.positive_weight!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.select_on not in SELECT_ON:

@@ -65,10 +65,10 @@ def action(config: EnvConfig, slot: int, orientation: int, x: int, y: int) -> ja
     return jnp.int32(encode_action(slot, orientation, x, y, config))
 
 
-def load_experiment(name: str) -> types.ModuleType:
-    """The script experiments/<name>.py as a module (the scripts are not a package)."""
+def load_experiment(name: str, folder: str = "experiments") -> types.ModuleType:
+    """The script <folder>/<name>.py (experiments/ or benchmarks/) as a module (the scripts are not a package)."""
     spec = importlib.util.spec_from_file_location(
-        name, os.path.join(os.path.dirname(__file__), "..", "experiments", f"{name}.py"))
+        name, os.path.join(os.path.dirname(__file__), "..", folder, f"{name}.py"))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

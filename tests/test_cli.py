@@ -84,6 +84,33 @@ def test_bad_arguments_exit_with_code_2_and_name_the_field(argv, field, capsys):
     assert not os.path.exists("unused")  # refused before anything is written
 
 
+def test_output_paths_and_training_flags_are_checked_before_any_work(tmp_path, capsys):
+    a_file = tmp_path / "file"
+    a_file.write_text("not a folder")
+    made = [tmp_path / name for name in ("data", "out", "run")]  # none may appear
+    cases = [
+        (["evaluate", "--json", str(tmp_path)], "--json", "is a folder: name a file"),
+        (["evaluate", "--render", str(a_file / "pallet.png")], "--render", "is not a writable folder"),
+        (["collect", "--out", str(a_file)], "--out", "exists and is not a folder"),
+        (["collect", "--out", str(made[0]), "--json", str(tmp_path)], "--json", "is a folder"),
+        (["collect", "--out", str(made[0]), "--distributed", "--devices", "1"], "--devices", "not with --distributed"),
+        (["relabel", "--data", str(tmp_path / "missing"), "--out", str(made[1])], "--data", "is not a folder"),
+        (["relabel", "--data", str(tmp_path), "--out", str(a_file)], "--out", "exists and is not a folder"),
+        (["train-mask", "--data", str(tmp_path), "--out", str(a_file)], "--out", "exists and is not a folder"),
+        (["train-mask", "--data", str(tmp_path), "--out", str(made[2]), "--lr", "inf"], "--lr", "must be finite"),
+        (["train-mask", "--data", str(tmp_path), "--out", str(made[2]), "--positive-weight", "nan"],
+         "--positive-weight", "must be finite"),
+        # the network's flags before the data is read: --data here holds no samples, which would be said first
+        (["train-mask", "--data", str(tmp_path), "--out", str(made[2]), "--features", "0"], "--features",
+         "features must be positive integers"),
+    ]
+    for argv, flag, message in cases:
+        assert cli.main(argv) == 2, argv
+        error = capsys.readouterr().err
+        assert error.startswith(f"palletjax {argv[0]}: error: {flag}") and message in error, (argv, error)
+    assert not any(path.exists() for path in made)
+
+
 def test_unknown_planner_is_an_argparse_error(capsys):
     with pytest.raises(SystemExit) as exit_info:
         cli.main(["evaluate", "--planner", "greedy"])

@@ -853,9 +853,16 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     for bad, message in ((["--out", out], "--out needs one path per --run"),
                          (["--out", out, out_extra, "--symmetries", "--views", "plain"], "--symmetries is"),
                          (["--out", out, out], "must be distinct"),
-                         (["--out", out, out_extra, "--max-samples", "0"], "--max-samples and --picture-samples")):
+                         (["--out", out, out_extra, "--max-samples", "0"], "--max-samples and --picture-samples"),
+                         (["--out", out, out_extra, "--validation-fraction", "1.5"], "--validation-fraction must be"),
+                         (["--out", str(tmp_path), out_extra], "--out and --picture name files, got folders")):
         with pytest.raises(SystemExit, match=message):
             mask_iou.main(["--data", data, "--run", run, extra_run, "--split", "all", *bad])
+    with pytest.raises(SystemExit, match="--run: no such run folder"):
+        mask_iou.main(["--data", data, "--run", str(tmp_path / "missing"), "--out", out])
+    # trained at 0.3: another fraction would call some training episodes validation
+    with pytest.raises(SystemExit, match=r"the runs were trained with \[0.3\]"):
+        mask_iou.main(["--data", data, "--run", run, "--validation-fraction", "0.1", "--out", out])
     table = reports[out]["table"]["all"]
     assert set(table) == {"denoised", "single_draw"} and set(table["denoised"]) == {"support", "com", "learned"}
     # The labels are the support rule itself: the support mask scores exactly 1 against them.

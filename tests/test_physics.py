@@ -1105,6 +1105,39 @@ def test_agreement_pool_weights_each_figure_by_its_cells(tmp_path):
         script.main(["--pool", *paths, "--seed", "3"])
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--episodes", "0"], "--episodes must be >= 1, got 0"),
+    (["--cells", "-1"], "--cells must be >= 1"),
+    (["--workers", "0"], "--workers must be in 1..1024"),
+    (["--seed", str(2**32)], "--seed must be in 0..4294967295"),
+    (["--fill-levels", "5", "80"], r"--fill-levels must be in 0..79 \(boxes placed\), got \[80\]"),
+    (["--only", "dbl@20"], "--only 'dbl@20': PLANNER@FILL"),
+    (["--only", "greedy@5"], "--only 'greedy@5'"),
+    (["--draws", "0"], "--draws: PhysicsConfig.num_draws"),
+    (["--buffer", "9"], "--buffer / --max-free / --max-static / --draws: EnvConfig.buffer_size"),
+])
+def test_agreement_refuses_bad_flags_before_any_rollout(argv, message, tmp_path):
+    """A sampling run's flags are checked, and its configs built, before the planners' rollouts compile."""
+    script = load_experiment("physics_agreement")
+    with pytest.raises(SystemExit, match=message):
+        script.main([*argv, "--out", str(tmp_path / "report.json")])
+    assert not (tmp_path / "report.json").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--workers", "0"], "--workers and --reference-cells must be >= 1 for the C pool"),  # not a silent skip
+    (["--episodes", "0"], "--episodes must be >= 1"),
+    (["--fill-levels", "30", "80"], r"--fill-levels must be in 0..79 \(boxes placed\), got \[80\]"),
+    (["--draws", "1", "2000"], "PhysicsConfig.num_draws must be in 1..1024, got 2000"),
+    (["--chunks", "20000000"], "PhysicsConfig.max_rollouts_per_call"),
+])
+def test_labeling_benchmark_refuses_bad_flags_before_any_rollout(argv, message, tmp_path):
+    script = load_experiment("labeling_throughput", folder="benchmarks")
+    with pytest.raises(SystemExit, match=message):
+        script.main([*argv, "--out", str(tmp_path / "report.json")])
+    assert not (tmp_path / "report.json").exists()
+
+
 def test_agreement_pool_takes_a_reports_variant_in_place_of_its_default(tmp_path):
     """`--pool REPORT:VARIANT`: that variant's (a), (b) and groups' (b) stand in for the default's, with
     the groups' cells and the physics config (its overrides applied) from the report; a missing variant
