@@ -38,8 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", required=True, help="JSON report")
     args = parser.parse_args(argv)
-    for name, low in (("samples", 1), ("draws", 1)):
-        if getattr(args, name) < low:
+    for name, low in (("samples", 1), ("draws", 1), ("workers", 1)):
+        if getattr(args, name) is not None and getattr(args, name) < low:
             parser.error(f"--{name} must be >= {low}, got {getattr(args, name)}")
     try:
         overrides = physics.parse_physics_settings(args.physics)

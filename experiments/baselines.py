@@ -24,11 +24,20 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--buffers", type=int, nargs="+", default=[1, 3, 5])
-    parser.add_argument("--planners", nargs="+", default=list(PLANNER_NAMES))
+    parser.add_argument("--planners", nargs="+", default=list(PLANNER_NAMES), choices=PLANNER_NAMES)
     parser.add_argument("--stability", default="support", choices=("support", "com"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if not 0 <= args.seed < 2**32:  # a key reads a seed modulo 2**32
+        parser.error(f"--seed must be in 0..{2**32 - 1}, got {args.seed}")
+    for buffer in args.buffers:  # every setting checked before the first planner compiles
+        try:
+            EnvConfig(buffer_size=buffer)
+        except ValueError as error:
+            parser.error(f"--buffers: {error}")
     device = jax.devices()[0].device_kind
     rows = []
     for planner_name in args.planners:

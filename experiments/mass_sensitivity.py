@@ -67,6 +67,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="the redrawn masses")
     parser.add_argument("--out", required=True, help="JSON")
     args = parser.parse_args(argv)
+    if not 0.0 < args.threshold < 1.0:
+        parser.error(f"--threshold must lie in (0, 1), got {args.threshold}")
+    if not 0 <= args.seed < 2**32:
+        parser.error(f"--seed must be in 0..{2**32 - 1}, got {args.seed}")
     low, high = args.mass_range
     try:
         EnvParams(box_mass_min=low, box_mass_max=high).validate()

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import SMALL_CONFIG, reference_masks, with_heightmap
+from conftest import SMALL_CONFIG, load_experiment, reference_masks, with_heightmap
 from palletjax.env import Palletization, decode_action, encode_action
 from palletjax.heuristics import PLANNER_NAMES, make_planner
 from palletjax.types import ORIENTATIONS, EnvConfig
@@ -216,3 +216,17 @@ def test_a_com_planner_on_observations_without_the_com_mask_says_so():
     for name in PLANNER_NAMES:
         with pytest.raises(ValueError, match=r"planner's mask is 'com'.*with_com_mask=True"):
             jax.jit(make_planner(name, config, mask="com"))(jax.random.PRNGKey(1), timestep.observation)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--episodes", "0"], "--episodes must be >= 1"),
+    (["--buffers", "3", "9"], "--buffers: EnvConfig.buffer_size must be in 1..5"),
+    (["--planners", "greedy"], "invalid choice: 'greedy'"),
+    (["--seed", str(2**32)], "--seed must be in 0..4294967295"),
+])
+def test_baselines_script_refuses_bad_flags_before_any_episode(argv, message, tmp_path, capsys):
+    script = load_experiment("baselines")
+    with pytest.raises(SystemExit):
+        script.main([*argv, "--out", str(tmp_path / "baselines.json")])
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "baselines.json").exists()
