@@ -857,6 +857,49 @@ def pose_offsets(state: EnvState) -> jax.Array:
     return jnp.where(placed, shift + half_diagonal * turn, 0.0)  # unplaced rows hold zero quaternions
 
 
+class CellConditions(NamedTuple):
+    """What `plan_cells` decides a cell by, every field (L, W): the statics each shortcut tests."""
+
+    feasible: jax.Array  # bool: on the pallet and under the height limit
+    resting_height: jax.Array  # int32 in
+    no_wall: jax.Array  # bool: no cell of the ring is taller than the resting height
+    on_solid: jax.Array  # bool: every box under the footprint at the resting height is solid (`solid_boxes`)
+    square_inside: jax.Array  # bool: the square of half-size `margin` around the centre is inside the supported hull
+    outside: jax.Array  # bool: the centre is more than `margin` outside the supported hull and the reach polygon
+    clear_below: jax.Array  # bool: nothing of footprint or ring below the resting height within the tipping drop
+    margin: jax.Array  # float32 in: decide_margin plus the carriers' pose offsets
+
+
+def cell_conditions(state: EnvState, dims: jax.Array, env_config: EnvConfig, config: PhysicsConfig) -> CellConditions:
+    """The statics of every corner cell of a (state, box of oriented dims (3,)) pair that `plan_cells`
+    combines into its shortcuts (see there); `outside` and `clear_below` are False unless
+    `config.skip_toppling`, whose centre-of-mass features they need."""
+    features = geometry.placement_features(state.heightmap, dims, env_config, with_com=config.skip_toppling)
+    resting = features.resting_height
+    lo, hi = state.placed_corner, state.placed_corner + state.placed_dims
+    cells_x = jnp.arange(env_config.pallet_length)[None, :, None]
+    cells_y = jnp.arange(env_config.pallet_width)[None, None, :]
+    touches = (  # (B, L, W): box j's top carries a footprint with its corner on the cell
+        (cells_x < hi[:, 0, None, None]) & (cells_x + dims[0] > lo[:, 0, None, None])
+        & (cells_y < hi[:, 1, None, None]) & (cells_y + dims[1] > lo[:, 1, None, None])
+        & (hi[:, 2, None, None] == resting[None])
+        & (jnp.arange(env_config.num_boxes) < state.num_placed)[:, None, None]
+    )  # fmt: skip
+    offset = jnp.max(jnp.where(touches, pose_offsets(state)[:, None, None], 0.0), axis=0)
+    margin = config.decide_margin + offset  # (L, W) in
+    around = _surroundings(state.heightmap, dims, resting, config.decide_ring, margin, env_config)
+    on_solid = ~jnp.any(touches & ~solid_boxes(state, env_config)[:, None, None], axis=0)
+    if config.skip_toppling:
+        diagonal = jnp.sqrt(jnp.sum(dims[:2].astype(jnp.float32) ** 2))  # in
+        catch = diagonal * np.tan(np.deg2rad(1.5 * config.turn_threshold))  # in of drop
+        clear_below = (resting - around.lower_max) > catch
+        outside = (features.com_slack < -margin) & (around.reach_slack < -margin)
+    else:
+        clear_below = outside = jnp.zeros_like(features.geometric)
+    return CellConditions(features.geometric, resting, around.ring_max <= resting, on_solid, around.square_inside,
+                          outside, clear_below, margin)
+
+
 def plan_cells(state: EnvState, dims: jax.Array, env_config: EnvConfig, config: PhysicsConfig) -> CellPlan:
     """Which cells need simulating; the others are decided by statics alone.
 
@@ -874,40 +917,19 @@ def plan_cells(state: EnvState, dims: jax.Array, env_config: EnvConfig, config: 
         within the drop that would catch the box before it turns 1.5 x `turn_threshold`: it tips
         about a hull edge and falls: 0.
     d covers the placement noise (4 sigma of 0.05 in is 0.2 in); the agreement experiment measures
-    what is left.
+    what is left. `cell_conditions` gives the statics these combine.
     """
-    features = geometry.placement_features(state.heightmap, dims, env_config, with_com=config.skip_toppling)
-    resting = features.resting_height
-    feasible = features.geometric
-    lo, hi = state.placed_corner, state.placed_corner + state.placed_dims
-    cells_x = jnp.arange(env_config.pallet_length)[None, :, None]
-    cells_y = jnp.arange(env_config.pallet_width)[None, None, :]
-    touches = (  # (B, L, W): box j's top carries a footprint with its corner on the cell
-        (cells_x < hi[:, 0, None, None]) & (cells_x + dims[0] > lo[:, 0, None, None])
-        & (cells_y < hi[:, 1, None, None]) & (cells_y + dims[1] > lo[:, 1, None, None])
-        & (hi[:, 2, None, None] == resting[None])
-        & (jnp.arange(env_config.num_boxes) < state.num_placed)[:, None, None]
-    )  # fmt: skip
-    offset = jnp.max(jnp.where(touches, pose_offsets(state)[:, None, None], 0.0), axis=0)
-    margin = config.decide_margin + offset  # (L, W) in
-    around = _surroundings(state.heightmap, dims, resting, config.decide_ring, margin, env_config)
-    no_wall = around.ring_max <= resting
-    decided_stable = ((resting == 0) & no_wall) if config.skip_floor else jnp.zeros_like(feasible)
+    c = cell_conditions(state, dims, env_config, config)
+    up = c.resting_height > 0
+    decided_stable = (~up & c.no_wall) if config.skip_floor else jnp.zeros_like(c.feasible)
     if config.skip_solid:
-        on_solid = ~jnp.any(touches & ~solid_boxes(state, env_config)[:, None, None], axis=0)
-        decided_stable = decided_stable | (on_solid & around.square_inside & no_wall & (resting > 0))
-    decided_unstable = jnp.zeros_like(feasible)
-    if config.skip_toppling:
-        diagonal = jnp.sqrt(jnp.sum(dims[:2].astype(jnp.float32) ** 2))  # in
-        catch = diagonal * np.tan(np.deg2rad(1.5 * config.turn_threshold))  # in of drop
-        clear_below = (resting - around.lower_max) > catch
-        outside = (features.com_slack < -margin) & (around.reach_slack < -margin)
-        decided_unstable = outside & no_wall & clear_below & (resting > 0)
-    decided = (decided_stable | decided_unstable) & feasible
+        decided_stable = decided_stable | (c.on_solid & c.square_inside & c.no_wall & up)
+    decided_unstable = (c.outside & c.no_wall & c.clear_below & up) if config.skip_toppling else jnp.zeros_like(c.feasible)
+    decided = (decided_stable | decided_unstable) & c.feasible
     return CellPlan(
-        simulate=feasible & ~decided,
-        decided=jnp.where(feasible & decided_stable, 1.0, 0.0).astype(jnp.float32),
-        resting_height=resting,
+        simulate=c.feasible & ~decided,
+        decided=jnp.where(c.feasible & decided_stable, 1.0, 0.0).astype(jnp.float32),
+        resting_height=c.resting_height,
     )
 
 

@@ -795,6 +795,25 @@ def test_brick_centred_on_a_solid_tower_is_decided_stable_and_the_c_reference_ag
     assert plan.simulate[6, 3] and plan.simulate[2, 3]  # on the brick's overhang, and over the tower
 
 
+def test_cell_conditions_sort_every_simulated_cell_into_one_kind_and_the_toppling_overhang_is_inside_nonsolid():
+    """`physics.cell_conditions` gives what `plan_cells` decides by, and `shortcut_headroom.py`'s kinds
+    split the simulated cells: a shortcut for carriers that are not solid would need the carriers'
+    statics, since the heavy cube on the balanced brick's overhang (which topples it, the test above)
+    has its centre well inside its support and no wall."""
+    script = load_experiment("shortcut_headroom")
+    balanced = build((CUBE, 2, 3, TOWER_MASS), (BRICK, 2, 2, 0.5))
+    conditions_of = jax.jit(physics.cell_conditions, static_argnums=(2, 3))
+    for state in (balanced, tower_scene(), step_scene()):
+        plan = plan_one(state, CUBE_DIMS)
+        conditions = jax.tree.map(np.asarray, conditions_of(state, jnp.asarray(CUBE_DIMS), ENV, SHORTCUTS))
+        np.testing.assert_array_equal(conditions.resting_height, plan.resting_height)
+        kinds = {name: mask & plan.simulate for name, mask in script.kinds_of(conditions).items()}
+        np.testing.assert_array_equal(sum(mask.astype(int) for mask in kinds.values()), plan.simulate.astype(int))
+        if state is balanced:
+            overhang, over_tower = (6, 3), (2, 3)  # the cube toppling the brick, and standing over the tower
+            assert kinds["inside_nonsolid"][overhang] and kinds["inside_nonsolid"][over_tower]
+
+
 @pytest.mark.parametrize(
     "field, value",
     [
