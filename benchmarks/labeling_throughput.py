@@ -106,7 +106,7 @@ def main(argv=None) -> int:
     parser.add_argument("--chunks", type=int, nargs="+", default=[8192, 65536],
                         help="rollouts per MJX call (the batch size)")
     parser.add_argument("--draws", type=int, nargs="+", default=[1, 8], help="K values (K>1 at the largest chunk)")
-    parser.add_argument("--workers", type=int, default=os.cpu_count())
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--reference-cells", type=int, default=6, help="C reference cells per pair")
     parser.add_argument("--max-free", type=int, default=physics.PhysicsConfig.max_free)
     parser.add_argument("--max-static", type=int, default=physics.PhysicsConfig.max_static)

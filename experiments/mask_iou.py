@@ -451,11 +451,16 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"the runs were trained with validation fractions {sorted(fractions)}: "
                              "give --validation-fraction, or score them apart")
         (fraction,) = fractions
-    elif args.split != "all":  # another fraction than the runs' would call some of their training episodes validation
-        trained = {float(saved.get("extra", {}).get("validation_fraction", 0.1)) for _, _, saved in loaded}
-        if trained != {fraction}:
-            raise SystemExit(f"--validation-fraction {fraction}: the runs were trained with {sorted(trained)}, so "
-                             f"--split {args.split} would not be their split")
+    elif args.split != "all":  # on a run's own data another fraction would call some of its training episodes validation
+        given = sorted(map(os.path.abspath, args.data))
+        for run, (_, _, saved) in zip(args.run, loaded):
+            extra = saved.get("extra", {})
+            data = extra.get("data")
+            trained_on = sorted([data] if isinstance(data, str) else data or [])
+            trained = float(extra.get("validation_fraction", 0.1))
+            if trained_on == given and trained != fraction:
+                raise SystemExit(f"--validation-fraction {fraction}: --run {run} was trained on this --data with "
+                                 f"{trained}, so --split {args.split} would not be its split")
     reference = prepare(args.data, args.split, fraction, loaded[0][0].config.height_limit, args.exclude_seen,
                         args.max_samples, args.seed)
     # Every run's plain scores before any averaged ones (8 forward passes a sample).

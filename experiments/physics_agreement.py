@@ -345,7 +345,7 @@ def check_arguments(args: argparse.Namespace) -> None:
     """Every flag of a sampling run in range, and the configs built, before any rollout or compilation."""
     num_boxes = EnvConfig().num_boxes
     for name, low, high in (("episodes", 1, None), ("cells", 1, None), ("shortcut_cells", 0, None),
-                            ("workers", 1, 1024), ("seed", 0, 2**32 - 1)):  # a key reads a seed modulo 2**32
+                            ("workers", 1, None), ("seed", 0, 2**32 - 1)):  # a key reads a seed modulo 2**32
         value = getattr(args, name)
         if value < low or (high is not None and value > high):
             allowed = f">= {low}" if high is None else f"in {low}..{high}"
@@ -377,7 +377,7 @@ def main(argv=None) -> int:
     parser.add_argument("--shortcut-cells", type=int, default=2,
                         help="cells decided without simulating sampled per pair and kind (floor, solid, toppling)")
     parser.add_argument("--draws", type=int, default=16, help="K noise draws per cell")
-    parser.add_argument("--workers", type=int, default=os.cpu_count())
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--max-free", type=int, default=physics.PhysicsConfig.max_free)
     parser.add_argument("--max-static", type=int, default=physics.PhysicsConfig.max_static)
     parser.add_argument("--variant", action="append", default=[], metavar="NAME:FIELD=VALUE,...",

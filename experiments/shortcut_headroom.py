@@ -9,20 +9,25 @@ stored probabilities are all 1 (or all 0) to within their draws.
     python experiments/shortcut_headroom.py --data experiments/results/mask_h100b/eval_c_settle1_k32 \\
         --out experiments/results/shortcut_headroom_evalc_settle1_k32_cpu.json
 
-Kinds (the centre's margin d is `decide_margin` plus the carriers' pose offsets, as in plan_cells):
+Kinds (the centre's margin d is `decide_margin` plus the carriers' pose offsets, as in plan_cells),
+one per cell, whatever shortcuts the data's physics had on:
   inside_wall_floor   the centre's square of half-size d inside the supported hull, on the floor,
                       a taller box in the ring (skip_floor wants none: a turned box pushes into it)
   inside_wall_boxes   the same on boxes (skip_solid wants no wall either)
+  floor_clear         the centre's square inside, on the floor, no wall (skip_floor's cells, if off)
   inside_nonsolid     the centre's square inside, no wall, but a carrier is not solid (skip_solid
                       wants every carrier solid: only a simulation sees a carrier give way)
+  inside_solid        the centre's square inside, no wall, every carrier solid (skip_solid's, if off)
   outside_held        the centre more than d outside the hull and the reach polygon, but a wall in
                       the ring or something within the drop may catch it (skip_toppling wants neither)
+  outside_clear       the centre outside, nothing to catch it (skip_toppling's cells, if off)
   edge                the rest: the centre within d of the hull's edge, where the noise decides
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 
@@ -33,22 +38,30 @@ import numpy as np
 from palletjax import dataset, physics
 from palletjax.io import atomic_write_json
 
-KINDS = ("inside_wall_floor", "inside_wall_boxes", "inside_nonsolid", "outside_held", "edge")
-FILLS = ((0, 10), (11, 25), (26, 79))  # boxes placed, inclusive
+KINDS = ("inside_wall_floor", "inside_wall_boxes", "floor_clear", "inside_nonsolid", "inside_solid", "outside_held",
+         "outside_clear", "edge")
+FILL_EDGES = (10, 25)  # boxes placed: 0-10, 11-25, 26 and more
 
 
 def kinds_of(c: physics.CellConditions) -> dict[str, np.ndarray]:
-    """(M, L, W) bool per kind, of cells the plan leaves to simulation (the kinds are disjoint)."""
+    """(..., L, W) bool per kind (KINDS): every cell is of exactly one. `c` needs the toppling statics
+    (`cell_conditions` with skip_toppling on)."""
     up = c.resting_height > 0
-    inside = c.square_inside
-    wall = ~c.no_wall
-    return {
+    inside, wall = c.square_inside, ~c.no_wall
+    falls = ~inside & c.outside & up
+    held = wall | ~c.clear_below
+    kinds = {
         "inside_wall_floor": inside & wall & ~up,
         "inside_wall_boxes": inside & wall & up,
+        "floor_clear": inside & ~wall & ~up,
         "inside_nonsolid": inside & ~wall & up & ~c.on_solid,
-        "outside_held": ~inside & c.outside & up & (wall | ~c.clear_below),
-        "edge": ~inside & ~(c.outside & up),
+        "inside_solid": inside & ~wall & up & c.on_solid,
+        "outside_held": falls & held,
+        "outside_clear": falls & ~held,
+        "edge": ~inside & ~falls,
     }
+    assert tuple(kinds) == KINDS
+    return kinds
 
 
 def probability_summary(p: np.ndarray, draws: np.ndarray) -> dict:
@@ -76,10 +89,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--data: {error}")
     if samples is None:
         parser.error(f"--data {' '.join(args.data)} holds no samples")
-    store = dataset.Dataset(args.data[0])
-    env_config, config = physics.recorded_configs(store.shards[0].get("meta", {}), f"{args.data[0]}'s first shard")
+    folder = next(folder for folder in args.data if dataset.Dataset(folder).shards)
+    env_config, config = physics.recorded_configs(dataset.Dataset(folder).shards[0].get("meta", {}),
+                                                  f"{folder}'s first shard")
     states = dataset.states_from_samples(samples, env_config)
-    conditions = jax.jit(jax.vmap(lambda state, dims: physics.cell_conditions(state, dims, env_config, config)))
+    statics = dataclasses.replace(config, skip_toppling=True)  # the toppling statics, whether the plan used them
+    conditions = jax.jit(jax.vmap(lambda state, dims: physics.cell_conditions(state, dims, env_config, statics)))
     plan = jax.jit(jax.vmap(lambda state, dims: physics.plan_cells(state, dims, env_config, config).simulate))
     parts, planned = [], []
     for begin in range(0, len(samples), args.batch):
@@ -91,10 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     simulated = samples.simulated & samples.geometric
     replanned = np.concatenate(planned)
     if not np.array_equal(replanned, samples.simulated):  # the stored labels must be of this plan
-        raise SystemExit(f"the plan of today's code differs from the stored one on {int((replanned != samples.simulated).sum())} "
-                         "cells: relabel the data first")
+        raise SystemExit(f"the plan of today's code with {folder}'s first recorded physics differs from the stored "
+                         f"one on {int((replanned != samples.simulated).sum())} cells: relabel the data, or give "
+                         "folders labelled with one physics")
     kinds = {name: mask & simulated for name, mask in kinds_of(c).items()}
-    assert sum(int(mask.sum()) for mask in kinds.values()) == int(simulated.sum())  # disjoint and complete
     draws = np.broadcast_to(samples.num_draws[:, None, None], simulated.shape)
     placed = np.broadcast_to(samples.num_placed[:, None, None], simulated.shape)
     report = {"data": [os.path.abspath(folder) for folder in args.data], "samples": len(samples),
@@ -103,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, mask in kinds.items():
         report["kinds"][name] = {**probability_summary(samples.probability[mask], draws[mask]),
                                  "share_of_simulated": float(mask.sum() / max(simulated.sum(), 1))}
-    for low, high in FILLS:
+    bounds = [(0, FILL_EDGES[0]), *zip([edge + 1 for edge in FILL_EDGES], [*FILL_EDGES[1:], env_config.num_boxes - 1])]
+    for low, high in bounds:
         level = (placed >= low) & (placed <= high)
         report["by_fill"][f"{low}-{high}"] = {
             "simulated_cells": int((simulated & level).sum()),

@@ -303,6 +303,9 @@ def collect(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - start
     written = written[0]
     meta["seconds"] = elapsed
+    if jax.process_index() != 0:
+        print(f"process {jax.process_index()}: labelled with the others; process 0 wrote {args.out}")
+        return 0
     summary = dataset.summarize(samples)
     rollouts = summary["simulated_cells"] * physics_config.num_draws
     summary.update({"written": written, "dataset_samples": len(store), "seconds": elapsed,
@@ -316,7 +319,7 @@ def collect(args: argparse.Namespace) -> int:
     print(f"  labelling      {summary['samples_per_second']:.1f} samples/s, {summary['rollouts_per_second']:.0f} "
           f"rollouts/s ({summary['simulated_cells']} cells x {physics_config.num_draws} draws in {elapsed:.1f} s, "
           f"{device})")
-    if args.json and jax.process_index() == 0:
+    if args.json:
         atomic_write_json(args.json, {**summary, **meta})
     return 0
 

@@ -861,7 +861,7 @@ def test_train_mask_command_trains_and_resumes(tmp_path, capsys):
     with pytest.raises(SystemExit, match="--run: no such run folder"):
         mask_iou.main(["--data", data, "--run", str(tmp_path / "missing"), "--out", out])
     # trained at 0.3: another fraction would call some training episodes validation
-    with pytest.raises(SystemExit, match=r"the runs were trained with \[0.3\]"):
+    with pytest.raises(SystemExit, match=r"was trained on this --data with 0.3"):
         mask_iou.main(["--data", data, "--run", run, "--validation-fraction", "0.1", "--out", out])
     table = reports[out]["table"]["all"]
     assert set(table) == {"denoised", "single_draw"} and set(table["denoised"]) == {"support", "com", "learned"}

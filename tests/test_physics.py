@@ -797,21 +797,31 @@ def test_brick_centred_on_a_solid_tower_is_decided_stable_and_the_c_reference_ag
 
 def test_cell_conditions_sort_every_simulated_cell_into_one_kind_and_the_toppling_overhang_is_inside_nonsolid():
     """`physics.cell_conditions` gives what `plan_cells` decides by, and `shortcut_headroom.py`'s kinds
-    split the simulated cells: a shortcut for carriers that are not solid would need the carriers'
-    statics, since the heavy cube on the balanced brick's overhang (which topples it, the test above)
-    has its centre well inside its support and no wall."""
+    split the cells, with the shortcuts on or off: a shortcut for carriers that are not solid would
+    need the carriers' statics, since the heavy cube on the balanced brick's overhang (which topples
+    it, the test above) has its centre well inside its support and no wall."""
     script = load_experiment("shortcut_headroom")
+    statics = dataclasses.replace(CONFIG, skip_toppling=True)  # as the script computes them
+
+    @functools.partial(jax.jit, static_argnums=2)
+    def sorted_cells(state, dims, config):
+        return physics.plan_cells(state, dims, ENV, config), physics.cell_conditions(state, dims, ENV, statics)
+
     balanced = build((CUBE, 2, 3, TOWER_MASS), (BRICK, 2, 2, 0.5))
-    conditions_of = jax.jit(physics.cell_conditions, static_argnums=(2, 3))
-    for state in (balanced, tower_scene(), step_scene()):
-        plan = plan_one(state, CUBE_DIMS)
-        conditions = jax.tree.map(np.asarray, conditions_of(state, jnp.asarray(CUBE_DIMS), ENV, SHORTCUTS))
-        np.testing.assert_array_equal(conditions.resting_height, plan.resting_height)
-        kinds = {name: mask & plan.simulate for name, mask in script.kinds_of(conditions).items()}
-        np.testing.assert_array_equal(sum(mask.astype(int) for mask in kinds.values()), plan.simulate.astype(int))
-        if state is balanced:
-            overhang, over_tower = (6, 3), (2, 3)  # the cube toppling the brick, and standing over the tower
-            assert kinds["inside_nonsolid"][overhang] and kinds["inside_nonsolid"][over_tower]
+    for config in (SHORTCUTS, CONFIG):  # every shortcut on, every one off
+        for state in (balanced, tower_scene(), step_scene()):
+            plan, conditions = jax.tree.map(np.asarray, sorted_cells(state, jnp.asarray(CUBE_DIMS), config))
+            np.testing.assert_array_equal(conditions.resting_height, plan.resting_height)
+            kinds = script.kinds_of(conditions)
+            np.testing.assert_array_equal(sum(mask.astype(int) for mask in kinds.values()), 1)  # one kind a cell
+            if config is CONFIG:  # nothing decided: every feasible cell simulated
+                np.testing.assert_array_equal(plan.simulate, conditions.feasible)
+            else:  # what the shortcuts decide are the kinds without a reason to simulate
+                decided = kinds["floor_clear"] | kinds["inside_solid"] | kinds["outside_clear"]
+                np.testing.assert_array_equal(plan.simulate, conditions.feasible & ~decided)
+            if state is balanced:
+                overhang, over_tower = (6, 3), (2, 3)  # the cube toppling the brick, and standing over the tower
+                assert kinds["inside_nonsolid"][overhang] and kinds["inside_nonsolid"][over_tower]
 
 
 @pytest.mark.parametrize(
@@ -1127,7 +1137,7 @@ def test_agreement_pool_weights_each_figure_by_its_cells(tmp_path):
 @pytest.mark.parametrize("argv, message", [
     (["--episodes", "0"], "--episodes must be >= 1, got 0"),
     (["--cells", "-1"], "--cells must be >= 1"),
-    (["--workers", "0"], "--workers must be in 1..1024"),
+    (["--workers", "0"], "--workers must be >= 1"),
     (["--seed", str(2**32)], "--seed must be in 0..4294967295"),
     (["--fill-levels", "5", "80"], r"--fill-levels must be in 0..79 \(boxes placed\), got \[80\]"),
     (["--only", "dbl@20"], "--only 'dbl@20': PLANNER@FILL"),
