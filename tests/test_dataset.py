@@ -874,10 +874,12 @@ def test_relabel_command_rejects_bad_input_before_any_physics(collected, tmp_pat
     Dataset(data).append(samples.take(np.arange(half)), COLLECT_CONFIG, configs)
     # The second shard does not record the configs: found before the first is simulated.
     Dataset(data).append(samples.take(np.arange(half, len(samples))), COLLECT_CONFIG, {"policy": "random"})
+    os.makedirs(tmp_path / "empty")
     for argv, message in (
         (["--data", data, "--out", str(tmp_path / "a"), "--draws", "0"], "--draws must be >= 1"),
         (["--data", data, "--out", data], "--out must be another folder"),
-        (["--data", str(tmp_path / "none"), "--out", str(tmp_path / "b")], "holds no samples"),
+        (["--data", str(tmp_path / "none"), "--out", str(tmp_path / "b")], "is not a folder"),
+        (["--data", str(tmp_path / "empty"), "--out", str(tmp_path / "b")], "holds no samples"),
         (["--data", data, "--out", str(tmp_path / "c")], "does not record the env and physics"),
     ):
         assert main(["relabel", *argv]) == 2
