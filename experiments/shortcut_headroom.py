@@ -94,14 +94,19 @@ def main(argv: list[str] | None = None) -> int:
                                                   f"{folder}'s first shard")
     states = dataset.states_from_samples(samples, env_config)
     statics = dataclasses.replace(config, skip_toppling=True)  # the toppling statics, whether the plan used them
-    conditions = jax.jit(jax.vmap(lambda state, dims: physics.cell_conditions(state, dims, env_config, statics)))
-    plan = jax.jit(jax.vmap(lambda state, dims: physics.plan_cells(state, dims, env_config, config).simulate))
+
+    @jax.jit
+    @jax.vmap
+    def conditions_and_plan(state, dims):  # the statics once; the plan of the data's own physics from them
+        c = physics.cell_conditions(state, dims, env_config, statics)
+        return c, physics.plan_from_conditions(c, config).simulate
+
     parts, planned = [], []
     for begin in range(0, len(samples), args.batch):
         batch = jax.tree.map(lambda leaf: leaf[begin : begin + args.batch], states)
-        dims = jnp.asarray(samples.box_dims[begin : begin + args.batch])
-        parts.append(jax.tree.map(np.asarray, conditions(batch, dims)))
-        planned.append(np.asarray(plan(batch, dims)))
+        c, simulate = conditions_and_plan(batch, jnp.asarray(samples.box_dims[begin : begin + args.batch]))
+        parts.append(jax.tree.map(np.asarray, c))
+        planned.append(np.asarray(simulate))
     c = physics.CellConditions(*(np.concatenate(leaves) for leaves in zip(*parts)))
     simulated = samples.simulated & samples.geometric
     replanned = np.concatenate(planned)

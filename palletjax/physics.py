@@ -919,7 +919,12 @@ def plan_cells(state: EnvState, dims: jax.Array, env_config: EnvConfig, config: 
     d covers the placement noise (4 sigma of 0.05 in is 0.2 in); the agreement experiment measures
     what is left. `cell_conditions` gives the statics these combine.
     """
-    c = cell_conditions(state, dims, env_config, config)
+    return plan_from_conditions(cell_conditions(state, dims, env_config, config), config)
+
+
+def plan_from_conditions(c: CellConditions, config: PhysicsConfig) -> CellPlan:
+    """`plan_cells`'s decision from its statics: conditions computed with skip_toppling on serve any
+    `config` (the toppling statics are read only where config.skip_toppling is)."""
     up = c.resting_height > 0
     decided_stable = (~up & c.no_wall) if config.skip_floor else jnp.zeros_like(c.feasible)
     if config.skip_solid:

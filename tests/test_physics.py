@@ -805,12 +805,14 @@ def test_cell_conditions_sort_every_simulated_cell_into_one_kind_and_the_topplin
 
     @functools.partial(jax.jit, static_argnums=2)
     def sorted_cells(state, dims, config):
-        return physics.plan_cells(state, dims, ENV, config), physics.cell_conditions(state, dims, ENV, statics)
+        conditions = physics.cell_conditions(state, dims, ENV, statics)
+        return physics.plan_cells(state, dims, ENV, config), conditions, physics.plan_from_conditions(conditions, config)
 
     balanced = build((CUBE, 2, 3, TOWER_MASS), (BRICK, 2, 2, 0.5))
     for config in (SHORTCUTS, CONFIG):  # every shortcut on, every one off
         for state in (balanced, tower_scene(), step_scene()):
-            plan, conditions = jax.tree.map(np.asarray, sorted_cells(state, jnp.asarray(CUBE_DIMS), config))
+            plan, conditions, derived = jax.tree.map(np.asarray, sorted_cells(state, jnp.asarray(CUBE_DIMS), config))
+            chex.assert_trees_all_equal(derived, plan)  # the shared statics give plan_cells's own plan
             np.testing.assert_array_equal(conditions.resting_height, plan.resting_height)
             kinds = script.kinds_of(conditions)
             np.testing.assert_array_equal(sum(mask.astype(int) for mask in kinds.values()), 1)  # one kind a cell
