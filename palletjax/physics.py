@@ -109,14 +109,17 @@ class PhysicsConfig:
     # every rollout runs the whole `settle_time` (the C references do: `reference_stability` always,
     # `local_reference_stability` by default). The physics judge of the environment always settles the whole time.
     # With the 1.0 s settle time the rule of 0.5 s days (0.05 in/s from 0.2 s) called 2 of 384 CPU
-    # rollouts stable that fell later (slow tippers on an edge); this one changed none, for 3.5x fewer
-    # steps than whole length (experiments/results/early_exit_settle1_cpu.json).
+    # rollouts stable that fell later (slow tippers on an edge); 0.02 in/s and 1 deg/s from 0.3 s changed
+    # none of those (experiments/results/early_exit_settle1_cpu.json) but 1 of 3,072 on an H200 (10, 30 and
+    # 50 boxes placed, experiments/results/early_exit_settle1_h200.json), a box turning 0.25-1 deg/s;
+    # 0.25 deg/s changed none of either, with any rest_speed up to 0.5 in/s, for 3.4x fewer steps (1.6 %
+    # more than 1 deg/s). The default since 2026-12-21.
     early_exit: bool = True
     check_every: float = 0.1  # s between checks, rounded to whole steps (the last segment may be shorter)
     rest_after: float = 0.3  # s, rounded up to whole steps; a rest verdict before this is not trusted (a box
     # on a knife edge starts slowly)
     rest_speed: float = 0.02  # in/s, every free box's centre
-    rest_spin: float = 1.0  # deg/s, every free box's angular speed
+    rest_spin: float = 0.25  # deg/s, every free box's angular speed
 
     def __post_init__(self) -> None:
         checks = {
