@@ -15,6 +15,9 @@ measured apart (first call) from run time (second call). The JSON is rewritten a
 so a run cut short keeps what it measured.
 
     python benchmarks/labeling_throughput.py --out benchmarks/results/labeling.json
+    # cheaper rollouts, timed (MJX and the C pool alike run the changed physics; a change of the
+    # settings the rollouts read needs the agreement measured again: physics_agreement.py --variant)
+    python benchmarks/labeling_throughput.py --fill-levels 30 --physics timestep=0.008 solver_iterations=4
 """
 
 from __future__ import annotations
@@ -119,6 +122,9 @@ def main(argv=None) -> int:
     parser.add_argument("--compare-whole-length", action="store_true",
                         help="also time K = 1 at the largest chunk with early_exit off (every rollout its whole settle time)")
     parser.add_argument("--skip-reference", action="store_true", help="no C MuJoCo pool")
+    parser.add_argument("--physics", nargs="+", default=[], metavar="FIELD=VALUE",
+                        help="other PhysicsConfig fields for every row (not num_draws, max_rollouts_per_call or "
+                             "early_exit: --draws, --chunks and the rows set those)")
     parser.add_argument("--out", default=None, help="JSON, rewritten after every row")
     args = parser.parse_args(argv)
     if args.batches < 1 or args.pairs < 1 or min(args.chunks) < 1 or min(args.draws) < 1 or args.episodes < 1:
@@ -130,16 +136,24 @@ def main(argv=None) -> int:
     outside = [level for level in args.fill_levels if not 0 <= level < env_config.num_boxes]
     if outside:
         raise SystemExit(f"--fill-levels must be in 0..{env_config.num_boxes - 1} (boxes placed), got {outside}")
+    try:
+        overrides = physics.parse_physics_settings(args.physics)
+    except ValueError as error:
+        raise SystemExit(f"--physics: {error}")
+    set_by_rows = sorted(set(overrides) & {"max_rollouts_per_call", "early_exit"})
+    if set_by_rows:
+        raise SystemExit(f"--physics {set_by_rows}: --chunks sets max_rollouts_per_call and the rows set early_exit")
     try:  # every config the rows run, before the rollouts that draw the states
+        base = dataclasses.replace(physics.PhysicsConfig(
+            max_free=args.max_free, max_static=args.max_static, settle_time=args.settle_time,
+            free_tiers=physics.default_tiers(args.max_free), contacts_per_free_body=args.contacts_per_free_body,
+            free_neighbours=not args.carriers_only), **overrides)
         for draws in args.draws:
             for chunk in args.chunks:
-                physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, settle_time=args.settle_time,
-                                      free_tiers=physics.default_tiers(args.max_free), num_draws=draws,
-                                      contacts_per_free_body=args.contacts_per_free_body,
-                                      max_rollouts_per_call=chunk)
+                dataclasses.replace(base, num_draws=draws, max_rollouts_per_call=chunk)
     except ValueError as error:
         raise SystemExit(f"--draws / --chunks / --max-free / --max-static / --settle-time / "
-                         f"--contacts-per-free-body: {error}")
+                         f"--contacts-per-free-body / --physics: {error}")
     if args.out is not None and os.path.isdir(args.out):
         raise SystemExit(f"--out {args.out} is a folder: name a file")
 
@@ -149,10 +163,6 @@ def main(argv=None) -> int:
     key = jax.random.key(0)
     states, fills = states_at_fill_levels(env, planner, key, args.episodes, tuple(args.fill_levels))
     params = physics.PhysicsParams()
-    base = physics.PhysicsConfig(max_free=args.max_free, max_static=args.max_static, settle_time=args.settle_time,
-                                 free_tiers=physics.default_tiers(args.max_free),
-                                 contacts_per_free_body=args.contacts_per_free_body,
-                                 free_neighbours=not args.carriers_only)
     rows = []
     report = {"device": device.device_kind, "platform": device.platform, "jax": jax.__version__,
               "physics_config": dataclasses.asdict(base), "env_config": dataclasses.asdict(env_config),

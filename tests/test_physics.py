@@ -1161,6 +1161,10 @@ def test_agreement_refuses_bad_flags_before_any_rollout(argv, message, tmp_path)
     (["--fill-levels", "30", "80"], r"--fill-levels must be in 0..79 \(boxes placed\), got \[80\]"),
     (["--draws", "1", "2000"], "PhysicsConfig.num_draws must be in 1..1024, got 2000"),
     (["--chunks", "20000000"], "PhysicsConfig.max_rollouts_per_call"),
+    (["--physics", "timestep=0.1"], "--physics: .*timestep"),  # out of its range, named
+    (["--physics", "frobnicate=1"], "--physics: physics setting 'frobnicate=1' must be FIELD=VALUE"),
+    (["--physics", "early_exit=false"], r"--physics \['early_exit'\]: --chunks sets"),  # the rows set it
+    (["--physics", "max_free=2"], "--physics: PhysicsConfig.free_tiers must lie in 1..max_free=2"),  # --max-free's tiers
 ])
 def test_labeling_benchmark_refuses_bad_flags_before_any_rollout(argv, message, tmp_path):
     script = load_experiment("labeling_throughput", folder="benchmarks")
