@@ -5,10 +5,11 @@
 # The parts run PhysicsConfig's defaults: since the settle time went from 0.5 s to 1.0 s (2026-12-20)
 # whole-length rollouts and the C pool take twice as long, so the parts that time them were cut
 # (early-exit 512 -> 256 cells a scene size, labeling and labeling-carriers-only 96 -> 64 pairs,
-# agreement 16 -> 12 episodes a planner) to keep inside a call; an estimate, not yet run at these sizes.
+# agreement 16 -> 12 episodes a planner) to keep inside a call (on an H200 on 2026-12-21: 88 s, 460 s,
+# 491 s, 405 s and 266 s for early-exit, labeling10, labeling50, agreement and labeling-carriers-only).
 #
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh early-exit    # issue 3: the early exit's rest rules
-#       against 4,096 whole rollouts (the 8-free scenes take most of it; JSON after each scene size)
+#       against up to 4,096 whole rollouts (3,072 on 2026-12-21: no scene of 1 free body; JSON after each scene size)
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh labeling      # issue 3: throughput at 30 boxes placed,
 #       early exit and whole length, K = 1 and 8, end to end, the C pool (~8 min at 0.5 s and 96 pairs: the first streamed call
 #       compiled for 152 s on an H200); labeling10 and labeling50 the same at 10 and 50 boxes;

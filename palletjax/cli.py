@@ -555,8 +555,8 @@ def build_parser() -> argparse.ArgumentParser:
     relabel_parser.add_argument("--pairs-per-call", type=int, default=256, help="samples per labeller call")
     relabel_parser.add_argument("--physics", nargs="+", default=[], metavar="FIELD=VALUE",
                                 help="PhysicsConfig fields to change from each shard's recorded physics, e.g. "
-                                     "settle_time=1.0 rest_after=0.3 rest_speed=0.02 (the defaults since "
-                                     "2026-12-20); the output records them (not with --add)")
+                                     "settle_time=1.0 rest_after=0.3 rest_speed=0.02 rest_spin=0.25 (the "
+                                     "defaults since 2026-12-21); the output records them (not with --add)")
     _add_engine_arguments(relabel_parser)
     relabel_parser.add_argument("--json", default=None, help="write the summary here")
     relabel_parser.set_defaults(handler=relabel)
