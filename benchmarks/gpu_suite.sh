@@ -17,7 +17,7 @@
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh agreement     # issue 3: agreement, early exit and
 #       whole-length rollouts against the same C draws, ~6 min at 0.5 s and 16 episodes
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh rollout-cost  # issue 3: labelling at 30 boxes with the
-#       defaults, timestep=0.008 and free_neighbours=false on one card (~3 min each; ROLLOUT_VARIANTS for others)
+#       defaults and 8 ms steps on one card (~4 min each; ROLLOUT_VARIANTS for others, two a call)
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh agreement-variants  # issue 3: those cheaper rollouts
 #       (8 ms steps; 4 solver iterations) against the C reference, 6 episodes a planner
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh mask-train    # issue 4: the mask's training data, ~9 min
@@ -91,18 +91,22 @@ for part in "$@"; do
       timeout 270 python3 benchmarks/mask_model.py --extra-inputs support slack resting ring_slack wall_slack \
         --out "$out/mask_model_planes_$card.json" 2>&1 | quiet | tail -16 ;;
     rollout-cost)  # 30 boxes, K = 1, early exit, no C pool: the defaults and cheaper settings on one card
-      # (ROLLOUT_VARIANTS overrides the list: ';'-separated, each one or more FIELD=VALUE, 'default' for none)
-      IFS=';' read -r -a variants <<< "${ROLLOUT_VARIANTS:-default;timestep=0.008;free_neighbours=false}"
+      # (ROLLOUT_VARIANTS overrides the list: ';'-separated, each one or more FIELD=VALUE, 'default' for
+      # none; two fit a call). 8 ms steps keep the checks on whole steps: 13 a check, rest from 0.312 s.
+      IFS=';' read -r -a variants <<< "${ROLLOUT_VARIANTS:-default;timestep=0.008 check_every=0.104 rest_after=0.312}"
       for variant in "${variants[@]}"; do
-        name=$(echo "$variant" | sed 's/[ =]/_/g; s/\./p/g')
-        settings=(); [ "$variant" = default ] || read -r -a settings <<< "$variant"
-        timeout 175 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 32768 --draws 1 \
+        read -r -a settings <<< "$variant"  # trimmed; a blank entry is skipped
+        [ ${#settings[@]} -eq 0 ] && continue
+        [ "${settings[*]}" = default ] && settings=()
+        name=$(echo "${settings[*]:-default}" | sed 's/\./p/g; s/[^A-Za-z0-9_]/_/g')
+        timeout 280 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 32768 --draws 1 \
           --batches 1 --skip-reference ${settings[@]:+--physics "${settings[@]}"} \
           --out "$out/rollout_cost_${name}_$card.json" 2>&1 | quiet | tail -3
       done ;;
     agreement-variants)  # the cheaper settings' agreement with C (every box free, the default physics)
       timeout 560 python3 experiments/physics_agreement.py --episodes 6 --cells 10 --shortcut-cells 0 \
-        --draws 16 --seed 1 --variant dt8:timestep=0.008 --variant it4:solver_iterations=4,line_search_iterations=4 \
+        --draws 16 --seed 1 --variant dt8:timestep=0.008,check_every=0.104,rest_after=0.312 \
+        --variant it4:solver_iterations=4,line_search_iterations=4 \
         --out "$out/physics_agreement_variants_$card.json" 2>&1 | quiet | tail -24 ;;
     *)
       echo "unknown part $part (early-exit, labeling, labeling10, labeling50, labeling-carriers-only, agreement, rollout-cost, agreement-variants, mask-train, mask-eval, relabel, scaling, env, mask-planes)" >&2; exit 2 ;;

@@ -17,7 +17,7 @@ so a run cut short keeps what it measured.
     python benchmarks/labeling_throughput.py --out benchmarks/results/labeling.json
     # cheaper rollouts, timed (MJX and the C pool alike run the changed physics; a change of the
     # settings the rollouts read needs the agreement measured again: physics_agreement.py --variant)
-    python benchmarks/labeling_throughput.py --fill-levels 30 --physics timestep=0.008 solver_iterations=4
+    python benchmarks/labeling_throughput.py --fill-levels 30 --physics timestep=0.008 check_every=0.104 rest_after=0.312
 """
 
 from __future__ import annotations
@@ -123,8 +123,9 @@ def main(argv=None) -> int:
                         help="also time K = 1 at the largest chunk with early_exit off (every rollout its whole settle time)")
     parser.add_argument("--skip-reference", action="store_true", help="no C MuJoCo pool")
     parser.add_argument("--physics", nargs="+", default=[], metavar="FIELD=VALUE",
-                        help="other PhysicsConfig fields for every row (not num_draws, max_rollouts_per_call or "
-                             "early_exit: --draws, --chunks and the rows set those)")
+                        help="other PhysicsConfig fields for every row (not those the flags above or the rows "
+                             "set: num_draws, max_rollouts_per_call, early_exit, max_free, max_static, "
+                             "settle_time, contacts_per_free_body, free_neighbours)")
     parser.add_argument("--out", default=None, help="JSON, rewritten after every row")
     args = parser.parse_args(argv)
     if args.batches < 1 or args.pairs < 1 or min(args.chunks) < 1 or min(args.draws) < 1 or args.episodes < 1:
@@ -140,9 +141,12 @@ def main(argv=None) -> int:
         overrides = physics.parse_physics_settings(args.physics)
     except ValueError as error:
         raise SystemExit(f"--physics: {error}")
-    set_by_rows = sorted(set(overrides) & {"max_rollouts_per_call", "early_exit"})
-    if set_by_rows:
-        raise SystemExit(f"--physics {set_by_rows}: --chunks sets max_rollouts_per_call and the rows set early_exit")
+    own_flags = {"max_rollouts_per_call": "--chunks", "early_exit": "the rows (--compare-whole-length)",
+                 "max_free": "--max-free", "max_static": "--max-static", "settle_time": "--settle-time",
+                 "contacts_per_free_body": "--contacts-per-free-body", "free_neighbours": "--carriers-only"}
+    taken = sorted(set(overrides) & set(own_flags))
+    if taken:  # one way to set each field, so a flag and an override cannot silently disagree
+        raise SystemExit(f"--physics {taken}: set by " + ", ".join(own_flags[name] for name in taken))
     try:  # every config the rows run, before the rollouts that draw the states
         base = dataclasses.replace(physics.PhysicsConfig(
             max_free=args.max_free, max_static=args.max_static, settle_time=args.settle_time,
@@ -165,7 +169,8 @@ def main(argv=None) -> int:
     params = physics.PhysicsParams()
     rows = []
     report = {"device": device.device_kind, "platform": device.platform, "jax": jax.__version__,
-              "physics_config": dataclasses.asdict(base), "env_config": dataclasses.asdict(env_config),
+              "physics_config": dataclasses.asdict(base), "physics_overrides": overrides,
+              "env_config": dataclasses.asdict(env_config),
               "rows": rows, "reference": {}}
     labellers = {}
     for level in args.fill_levels:

@@ -59,8 +59,8 @@ CONFIG = PhysicsConfig(
     max_free=3, max_static=2, settle_time=0.4, num_draws=2, skip_floor=False, skip_solid=False,
     skip_toppling=False, max_rollouts_per_call=64,
     free_tiers=(),  # one scene size: one compile per labeller (the tiers have a test of their own)
-    # the early exit's rest rule of the 0.5 s default: at 0.4 s of settling (four checks) a rest
-    # verdict from 0.2 s leaves two checks before the end, which the streaming tests need
+    # the early exit's rest speed and time of the 0.5 s default (rest_spin today's): at 0.4 s of settling
+    # (four checks) a rest verdict from 0.2 s leaves two checks before the end, which the streaming tests need
     rest_after=0.2, rest_speed=0.05,
 )
 SHORTCUTS = dataclasses.replace(CONFIG, skip_floor=True, skip_solid=True, skip_toppling=True)
@@ -1163,8 +1163,10 @@ def test_agreement_refuses_bad_flags_before_any_rollout(argv, message, tmp_path)
     (["--chunks", "20000000"], "PhysicsConfig.max_rollouts_per_call"),
     (["--physics", "timestep=0.1"], "--physics: .*timestep"),  # out of its range, named
     (["--physics", "frobnicate=1"], "--physics: physics setting 'frobnicate=1' must be FIELD=VALUE"),
-    (["--physics", "early_exit=false"], r"--physics \['early_exit'\]: --chunks sets"),  # the rows set it
-    (["--physics", "max_free=2"], "--physics: PhysicsConfig.free_tiers must lie in 1..max_free=2"),  # --max-free's tiers
+    (["--physics", "early_exit=false"], r"--physics \['early_exit'\]: set by the rows"),  # the rows set it
+    (["--physics", "free_neighbours=true", "max_free=2"],  # a flag's field: one way to set it
+     r"--physics \['free_neighbours', 'max_free'\]: set by --carriers-only, --max-free"),
+    (["--physics", "solver_iterations=0"], "--physics: .*solver_iterations"),
 ])
 def test_labeling_benchmark_refuses_bad_flags_before_any_rollout(argv, message, tmp_path):
     script = load_experiment("labeling_throughput", folder="benchmarks")
