@@ -123,8 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, mask in kinds.items():
         report["kinds"][name] = {**probability_summary(samples.probability[mask], draws[mask]),
                                  "share_of_simulated": float(mask.sum() / max(simulated.sum(), 1))}
-    bounds = [(0, FILL_EDGES[0]), *zip([edge + 1 for edge in FILL_EDGES], [*FILL_EDGES[1:], env_config.num_boxes - 1])]
-    for low, high in bounds:
+    tops = [-1, *FILL_EDGES, env_config.num_boxes - 1]  # each level's last box count, after the one before it
+    for low, high in ((below + 1, top) for below, top in zip(tops, tops[1:])):
         level = (placed >= low) & (placed <= high)
         report["by_fill"][f"{low}-{high}"] = {
             "simulated_cells": int((simulated & level).sum()),
