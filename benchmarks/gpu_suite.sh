@@ -20,6 +20,12 @@
 #       defaults and 8 ms steps on one card (~4 min each; ROLLOUT_VARIANTS for others, two a call)
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh agreement-variants  # issue 3: those cheaper rollouts
 #       (8 ms steps; 4 solver iterations) against the C reference, 6 episodes a planner
+#   source .whl/prelude && source benchmarks/warp_prelude.sh && bash benchmarks/gpu_suite.sh labeling-warp
+#       # issue 3: the labeller on MuJoCo Warp at 30 boxes with the C pool (ROLLOUT_VARIANTS=default
+#       rollout-cost on the same warm machine for MJX-JAX on that card); agreement-warp: MuJoCo Warp against C.
+#       warp-lang is staged first by two short calls (benchmarks/stage_warp.sh says how). On a fresh
+#       machine MuJoCo Warp compiles its kernels for each scene size on the first call: over 330 s for
+#       the four on an H200 on 2026-12-22 (37 s once cached in ~/.cache/warp, 42 MB)
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh mask-train    # issue 4: the mask's training data, ~9 min
 #       rounds of 25 states per policy until 400 s have passed, into OUT/mask_train.tar (a shard per
 #       round and policy: more files than a device call brings back)
@@ -42,7 +48,7 @@
 set -uo pipefail
 out=${OUT:-benchmarks/results}
 card=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '_'))" 2>/dev/null | tail -1)
-quiet() { grep -v -i -E "warp|/batch"; }
+quiet() { grep -v -i -E "warp|/batch|limit reached|To disable|overflow -|cuda_timer"; }
 for part in "$@"; do
   case "$part" in
     early-exit)
@@ -103,12 +109,19 @@ for part in "$@"; do
           --batches 1 --skip-reference ${settings[@]:+--physics "${settings[@]}"} \
           --out "$out/rollout_cost_${name}_$card.json" 2>&1 | quiet | tail -3
       done ;;
+    labeling-warp)  # 30 boxes on MuJoCo Warp (benchmarks/stage_warp.sh, then warp_prelude.sh), K = 1 and 8, the C pool
+      timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 16384 --draws 1 8 \
+        --batches 1 --physics mjx_impl=warp --out "$out/labeling30_warp_$card.json" 2>&1 | quiet | tail -6 ;;
+    agreement-warp)  # MuJoCo Warp's labels against C at scale (warp staged as for labeling-warp)
+      timeout 560 python3 experiments/physics_agreement.py --episodes 6 --cells 10 --shortcut-cells 0 \
+        --draws 16 --seed 2 --variant warp:mjx_impl=warp \
+        --out "$out/physics_agreement_warp_$card.json" 2>&1 | quiet | tail -24 ;;
     agreement-variants)  # the cheaper settings' agreement with C (every box free, the default physics)
       timeout 560 python3 experiments/physics_agreement.py --episodes 6 --cells 10 --shortcut-cells 0 \
         --draws 16 --seed 1 --variant dt8:timestep=0.008,check_every=0.104,rest_after=0.312 \
         --variant it4:solver_iterations=4,line_search_iterations=4 \
         --out "$out/physics_agreement_variants_$card.json" 2>&1 | quiet | tail -24 ;;
     *)
-      echo "unknown part $part (early-exit, labeling, labeling10, labeling50, labeling-carriers-only, agreement, rollout-cost, agreement-variants, mask-train, mask-eval, relabel, scaling, env, mask-planes)" >&2; exit 2 ;;
+      echo "unknown part $part (early-exit, labeling, labeling10, labeling50, labeling-carriers-only, agreement, rollout-cost, agreement-variants, labeling-warp, agreement-warp, mask-train, mask-eval, relabel, scaling, env, mask-planes)" >&2; exit 2 ;;
   esac
 done

@@ -144,7 +144,7 @@ def probability_agreement(p_a: np.ndarray, p_b: np.ndarray) -> dict:
 
 def parse_variant(text: str) -> tuple[str, dict]:
     """'name:field=value,field=value' -> (name, PhysicsConfig overrides); values parsed as int, float,
-    bool, or a tuple of ints joined by '+' (free_tiers=1+2)."""
+    bool, text for a text field (mjx_impl=warp), or a tuple of ints joined by '+' (free_tiers=1+2)."""
     name, _, body = text.partition(":")
     fields = {f.name: f.type for f in dataclasses.fields(physics.PhysicsConfig)}
     overrides = {}
@@ -155,6 +155,8 @@ def parse_variant(text: str) -> tuple[str, dict]:
         try:
             if value.lower() in ("true", "false"):
                 overrides[field] = value.lower() == "true"
+            elif fields[field] in ("str", str):
+                overrides[field] = value
             elif "+" in value or fields[field] in ("tuple[int, ...]", tuple):
                 overrides[field] = tuple(int(part) for part in value.split("+") if part)
             else:

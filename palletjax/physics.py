@@ -25,6 +25,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
+import importlib.util
 import multiprocessing
 import os
 from typing import NamedTuple
@@ -35,6 +36,7 @@ import mujoco
 import numpy as np
 from flax import struct
 from mujoco import mjx
+from mujoco.mjx._src import math as mjx_math
 
 from palletjax import geometry
 from palletjax.env import Judgement
@@ -43,6 +45,7 @@ from palletjax.types import EnvConfig, EnvState, Placement
 
 INCH = 0.0254  # m
 IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
+MJX_IMPLS = ("jax", "warp")  # PhysicsConfig.mjx_impl
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,6 +123,14 @@ class PhysicsConfig:
     # on a knife edge starts slowly)
     rest_speed: float = 0.02  # in/s, every free box's centre
     rest_spin: float = 0.25  # deg/s, every free box's angular speed
+    # MJX's implementation of the labeller's rollouts (`Labeller`): "jax" (MJX-JAX, XLA-compiled) or
+    # "warp" (MuJoCo Warp's CUDA kernels called from JAX; needs the `warp-lang` package, the `warp`
+    # extra, and one device). On an H200, 30-box scenes of 8 free and 8 static boxes: 2,869 whole
+    # rollouts/s against MJX-JAX's 818 at a batch of 4,096, single-draw verdicts equal to C MuJoCo's on
+    # 252 of 256 (MJX-JAX's on 253; benchmarks/warp_rollouts.py). Warp's buffers hold `contacts_per_free_body * (F + S)`
+    # contacts a scene (and 4 constraint rows each); a rollout that overflows them raises. The
+    # environment's physics judge and `simulate` run MJX-JAX only.
+    mjx_impl: str = "jax"
 
     def __post_init__(self) -> None:
         checks = {
@@ -161,6 +172,11 @@ class PhysicsConfig:
                 raise ValueError(f"PhysicsConfig.{name} must be True or False, got {getattr(self, name)!r}")
         if any(not (1 <= tier <= self.max_free) for tier in self.free_tiers):
             raise ValueError(f"PhysicsConfig.free_tiers must lie in 1..max_free={self.max_free}, got {self.free_tiers!r}")
+        if self.mjx_impl not in MJX_IMPLS:
+            raise ValueError(f"PhysicsConfig.mjx_impl must be one of {MJX_IMPLS}, got {self.mjx_impl!r}")
+        if self.mjx_impl == "warp" and self.contacts_per_free_body < 1:
+            raise ValueError("PhysicsConfig.contacts_per_free_body must be in 1..1024 with mjx_impl='warp' (it "
+                             f"sizes MuJoCo Warp's contact buffers), got {self.contacts_per_free_body}")
 
     @property
     def scene_sizes(self) -> tuple[int, ...]:
@@ -191,6 +207,7 @@ RAN_BEFORE_FIELD = {
     "early_exit": False,  # every rollout ran its whole settle time
     "static_new_box_first": False,  # statics nearest to any free body first, ties by index
     "free_neighbours": False,  # only the carriers free (the default before 2026-12-17)
+    "mjx_impl": "jax",  # MJX-JAX (the only implementation before 2026-12-22)
 }
 
 
@@ -218,7 +235,7 @@ def parse_physics_settings(settings: list[str] | tuple[str, ...]) -> dict:
                 value = type(default)(text)
         except ValueError:
             kind = {bool: "true or false", tuple: "comma-separated integers", int: "an integer",
-                    float: "a number"}[type(default)]
+                    float: "a number", str: "text"}[type(default)]
             raise ValueError(f"physics setting {setting!r}: {name} must be {kind}") from None
         # Its own range now (beside the widest max_free, no tiers); with the fields it joins where it
         # meets a config (`recorded_configs`): max_free=2 alone fits a record whose tiers are (1,).
@@ -621,10 +638,38 @@ def scene_xml(num_free: int, num_static: int, config: PhysicsConfig) -> str:
 def scene_model(num_free: int, num_static: int, config: PhysicsConfig) -> tuple[mujoco.MjModel, mjx.Model]:
     """The compiled C model and its MJX copy for a scene layout (cached per layout and config)."""
     model = mujoco.MjModel.from_xml_string(scene_xml(num_free, num_static, config))
+    if config.mjx_impl == "warp":
+        _require_warp()
     # Called first under a trace (simulate inside jit), put_model would cache tracers that leak into
     # every later trace: build concrete arrays whatever the context.
     with jax.ensure_compile_time_eval():
-        return model, mjx.put_model(model)
+        return model, mjx.put_model(model, impl=config.mjx_impl)
+
+
+def _require_warp() -> None:
+    """ImportError with the install line if MuJoCo Warp's `warp` package is missing."""
+    if importlib.util.find_spec("warp") is None:
+        raise ImportError("PhysicsConfig.mjx_impl='warp' needs the warp-lang package: "
+                          "pip install -e '.[warp]' (or mujoco-mjx[warp])")
+
+
+def _warp_data(num_free: int, num_static: int, config: PhysicsConfig, batch: int) -> mjx.Data:
+    """MuJoCo Warp's Data for a batch of `batch` scenes of the layout, built inside the trace: its
+    buffers hold `contacts_per_free_body * (F + S)` contacts a scene (one buffer the batch shares) and
+    4 constraint rows a contact (pyramidal cone, condim 3) in each scene."""
+    model, _ = scene_model(num_free, num_static, config)
+    capacity = config.contacts_per_free_body * (num_free + num_static)
+    with jax.ensure_compile_time_eval():
+        host = jax.device_get(mjx.make_data(model, impl="warp", naconmax=capacity * batch, njmax=4 * capacity))
+
+    def constant(leaf):
+        # Most leaves are one value throughout (the contact buffers): a broadcast, not a constant
+        # of naconmax entries folded into the program.
+        if not isinstance(leaf, np.ndarray) or leaf.size <= 1 or not np.all(leaf == leaf.flat[0]):
+            return jnp.asarray(leaf) if isinstance(leaf, np.ndarray) else leaf
+        return jnp.full(leaf.shape, leaf.flat[0], leaf.dtype)
+
+    return jax.tree.map(constant, host)
 
 
 def _box_inertia(half: jax.Array, mass: jax.Array) -> jax.Array:
@@ -651,7 +696,7 @@ def _scene_model(model: mjx.Model, scene: Scene) -> mjx.Model:
     invweight = jnp.stack([1.0 / scene.free_mass, jnp.mean(1.0 / inertia, axis=-1)], axis=-1)
     body_invweight0 = model.body_invweight0.at[1:].set(invweight)
     rbound = jnp.linalg.norm(geom_size, axis=-1).at[0].set(0.0)
-    return model.replace(
+    model = model.replace(
         geom_size=geom_size,
         geom_pos=geom_pos,
         geom_quat=geom_quat,
@@ -659,6 +704,19 @@ def _scene_model(model: mjx.Model, scene: Scene) -> mjx.Model:
         body_mass=body_mass,
         body_inertia=body_inertia,
         body_invweight0=body_invweight0,
+    )
+    if model.impl != mjx.Impl.WARP:
+        return model
+    # MuJoCo Warp reads more of what its put_model derived (its set_const), here as mj_setConst derives
+    # them for boxes: bounding boxes (centre 0, the half sizes), each free body its own subtree, a free
+    # joint's dof weights [1/m x3, mean(1/I) x3].
+    free_mass = scene.free_mass
+    dof_invweight0 = jnp.concatenate(
+        [jnp.repeat(1.0 / free_mass[:, None], 3, axis=1), jnp.repeat(invweight[:, 1:], 3, axis=1)], axis=1)
+    return model.replace(
+        geom_aabb=model.geom_aabb.at[1:, 1].set(geom_size[1:]),
+        body_subtreemass=model.body_subtreemass.at[1:].set(free_mass).at[0].set(jnp.sum(free_mass)),
+        dof_invweight0=dof_invweight0.reshape(-1),
     )
 
 
@@ -669,22 +727,36 @@ class Rollout(NamedTuple):
 
 
 def _settle(model: mjx.Model, qpos: jax.Array, qvel: jax.Array, warmstart: jax.Array, num_steps: int,
-            limit: jax.Array | None = None):
+            limit: jax.Array | None = None, template: mjx.Data | None = None):
     """num_steps MJX steps from (qpos (7F,), qvel (6F,), the solver's qacc warm start (6F,)): the same
-    three after, so a rollout can go on in a later call exactly where it stopped. With `limit` (a
-    traced step count), the steps from the limit on leave the state as it was."""
-    data = mjx.make_data(model).replace(qpos=qpos, qvel=qvel, qacc_warmstart=warmstart)
+    three after, so a rollout can go on in a later call exactly where it stopped, and () bool whether
+    MuJoCo Warp's buffers overflowed on any step (always False on MJX-JAX). With `limit` (a traced step
+    count), the steps from the limit on leave the state as it was. MuJoCo Warp needs `template`
+    (`_warp_data`); it keeps a static geom's world pose from that Data, so the scene's are set here."""
+    if model.impl == mjx.Impl.WARP:
+        statics = slice(1, model.ngeom - model.nbody + 1)  # after the floor, before one geom per free body
+        shape = template.geom_xmat[statics].shape
+        xmat = jax.vmap(mjx_math.quat_to_mat)(model.geom_quat[statics]).reshape(shape)
+        data = template.replace(geom_xpos=template.geom_xpos.at[statics].set(model.geom_pos[statics]),
+                                geom_xmat=template.geom_xmat.at[statics].set(xmat))
+    else:
+        data = mjx.make_data(model)
+    data = data.replace(qpos=qpos, qvel=qvel, qacc_warmstart=warmstart)
 
-    def body(data, index):
+    def body(carry, index):
+        data, overflow = carry
         stepped = mjx.step(model, data)
+        if model.impl == mjx.Impl.WARP:  # Warp counts past its buffers and drops what does not fit
+            impl = stepped._impl
+            overflow |= (jnp.max(impl.nacon) > impl.naconmax) | (jnp.max(impl.nefc) > impl.njmax)
         if limit is None:
-            return stepped, None
+            return (stepped, overflow), None
         keep = index < limit
-        return stepped.replace(**{field: jnp.where(keep, getattr(stepped, field), getattr(data, field))
-                                  for field in ("qpos", "qvel", "qacc_warmstart")}), None
+        return (stepped.replace(**{field: jnp.where(keep, getattr(stepped, field), getattr(data, field))
+                                   for field in ("qpos", "qvel", "qacc_warmstart")}), overflow), None
 
-    data, _ = jax.lax.scan(body, data, jnp.arange(num_steps))
-    return data.qpos, data.qvel, data.qacc_warmstart
+    (data, overflow), _ = jax.lax.scan(body, (data, jnp.bool_(False)), jnp.arange(num_steps))
+    return data.qpos, data.qvel, data.qacc_warmstart, overflow
 
 
 def _judge(scene: Scene, qpos: jax.Array, config: PhysicsConfig) -> Rollout:
@@ -714,12 +786,16 @@ def _initial_qpos(scene: Scene) -> jax.Array:
 
 
 def simulate(scene: Scene, config: PhysicsConfig) -> Rollout:
-    """Settle one scene in MJX for `config.num_steps` steps and judge it. vmap for batches."""
+    """Settle one scene in MJX for `config.num_steps` steps and judge it. vmap for batches. MJX-JAX only:
+    MuJoCo Warp sizes its buffers by the batch, which only the `Labeller`'s rollouts know."""
+    if config.mjx_impl != "jax":
+        raise ValueError(f"simulate (and the physics judge) run mjx_impl='jax', got {config.mjx_impl!r}: "
+                         "MuJoCo Warp runs in the Labeller")
     num_free, num_static = scene.free_half_size.shape[0], scene.static_half_size.shape[0]
     _, base = scene_model(num_free, num_static, config)
     model = _scene_model(base, scene)
     zeros = jnp.zeros((6 * num_free,))
-    qpos, _, _ = _settle(model, _initial_qpos(scene), zeros, zeros, config.num_steps)
+    qpos, _, _, _ = _settle(model, _initial_qpos(scene), zeros, zeros, config.num_steps)
     return _judge(scene, qpos, config)
 
 
@@ -738,6 +814,7 @@ class Checked(NamedTuple):
 
     finished: jax.Array  # bool: the verdict is settled (or the settle time is over)
     stable: jax.Array  # bool: the verdict (meaningful where finished)
+    overflow: jax.Array  # bool: MuJoCo Warp's contact or constraint buffers overflowed in the segment
 
 
 def _advance(flight: Flight, config: PhysicsConfig) -> tuple[Flight, Checked]:
@@ -747,15 +824,19 @@ def _advance(flight: Flight, config: PhysicsConfig) -> tuple[Flight, Checked]:
 
     segment = config.segment_steps
     ragged = config.num_steps % segment != 0  # the last segment is cut short at num_steps
+    template = None
+    if config.mjx_impl == "warp":
+        template = _warp_data(num_free, num_static, config, flight.steps.shape[0])
 
     def one(scene, qpos, qvel, warmstart, steps):
         limit = config.num_steps - steps if ragged else None
-        qpos, qvel, warmstart = _settle(_scene_model(base, scene), qpos, qvel, warmstart, segment, limit)
+        qpos, qvel, warmstart, overflow = _settle(_scene_model(base, scene), qpos, qvel, warmstart, segment, limit,
+                                                  template)
         steps = jnp.minimum(steps + segment, config.num_steps)
         stable = _judge(scene, qpos, config).stable
         rest = _at_rest(scene, qvel, config) & (steps >= config.rest_steps)
         finished = (steps >= config.num_steps) | (config.early_exit & (~stable | rest))
-        return Flight(scene, qpos, qvel, warmstart, steps), Checked(finished, stable)
+        return Flight(scene, qpos, qvel, warmstart, steps), Checked(finished, stable, overflow)
 
     return jax.vmap(one)(*flight)
 
@@ -1036,8 +1117,8 @@ def _compiled_advance(config: PhysicsConfig, sharding: jax.sharding.NamedShardin
 
 @jax.jit
 def _pack_checked(checked: Checked) -> jax.Array:
-    """(B,) int8: 2 x finished + stable, so a segment's verdicts come to the host in one transfer."""
-    return checked.finished.astype(jnp.int8) * 2 + checked.stable
+    """(B,) int8: 4 x overflow + 2 x finished + stable, so a segment's verdicts come to the host in one transfer."""
+    return checked.overflow.astype(jnp.int8) * 4 + checked.finished.astype(jnp.int8) * 2 + checked.stable
 
 
 def _merge(flight: Flight, fresh: Flight, refill: jax.Array) -> Flight:
@@ -1153,6 +1234,9 @@ class Labeller(_CellLabeller):
         available = jax.devices()
         if devices is not None and not (1 <= devices <= len(available)):
             raise ValueError(f"devices must be in 1..{len(available)} (the visible devices), got {devices}")
+        if config.mjx_impl == "warp" and (devices or len(available)) > 1:
+            raise ValueError(f"PhysicsConfig.mjx_impl='warp' labels on one device; pass devices=1 (of the "
+                             f"{len(available)} visible) or run mjx_impl='jax'")
         super().__init__(env_config, config, params)
         self.mesh = jax.sharding.Mesh(np.asarray(available[: devices or len(available)]), ("cells",))
         self._cells_sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec("cells"))
@@ -1247,9 +1331,15 @@ class Labeller(_CellLabeller):
                 slot = np.where(np.arange(narrower) < len(busy), slot[index], -1)
                 width = narrower
             flight, checked = self._advance[free_bodies](flight)
-            flags = _gather(_pack_checked(checked))  # one transfer for both
-            finished = (flags >= 2) & (slot >= 0)
-            stable[slot[finished]] = (flags[finished] % 2).astype(bool)
+            flags = _gather(_pack_checked(checked))  # one transfer for all three
+            overflowed = ((flags & 4) > 0) & (slot >= 0)
+            if np.any(overflowed):
+                raise RuntimeError(
+                    f"MuJoCo Warp's buffers overflowed in {int(overflowed.sum())} rollouts of {free_bodies} "
+                    f"free boxes (contacts_per_free_body={self.config.contacts_per_free_body} sizes them): "
+                    "raise it, or run mjx_impl='jax'")
+            finished = ((flags & 2) > 0) & (slot >= 0)
+            stable[slot[finished]] = (flags[finished] & 1).astype(bool)
             slot[finished] = -1
         return stable.reshape(len(pair), draws)
 
@@ -1362,6 +1452,9 @@ class PhysicsJudge:
 
     def __init__(self, env_config: EnvConfig, config: PhysicsConfig = PhysicsConfig(), params: PhysicsParams = PhysicsParams()):
         params.validate()
+        if config.mjx_impl != "jax":
+            raise ValueError(f"PhysicsJudge runs PhysicsConfig.mjx_impl='jax', got {config.mjx_impl!r} "
+                             "(MuJoCo Warp runs in the Labeller)")
         self.env_config = env_config
         self.config = config
         self.params = params

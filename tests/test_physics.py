@@ -492,6 +492,48 @@ def test_labels_match_the_c_reference_under_the_same_draws(labeller, tower, towe
     assert compared >= 100 and on_edge >= 10
 
 
+@pytest.fixture(scope="module")
+def warp_labeller() -> Labeller:
+    return Labeller(ENV, dataclasses.replace(CONFIG, mjx_impl="warp"), NOISY)
+
+
+def test_warp_labels_match_the_c_reference_under_the_same_draws(warp_labeller, tower, tower_labels):
+    # MuJoCo Warp (on the CPU here) on the labeller's scenes: the same cells, and C's verdicts off the knife edge.
+    labels = label_one(warp_labeller, KEY, tower)
+    np.testing.assert_array_equal(np.asarray(labels.simulated), np.asarray(tower_labels.simulated))
+    cells = np.argwhere(np.asarray(labels.simulated[0]))
+    reference = c_stable(tower, BRICK_DIMS, BRICK_MASS, cells, labeller_noise(KEY, 0, cells), CONFIG)
+    in_warp = np.asarray(labels.probability[0])[cells[:, 0], cells[:, 1]]
+    in_jax = np.asarray(tower_labels.probability[0])[cells[:, 0], cells[:, 1]]
+    clear = ~knife_edge(tower.heightmap, BRICK_DIMS, cells)
+    mismatch = cells[clear & (in_warp != reference.mean(axis=1))]
+    assert len(mismatch) == 0, f"MuJoCo Warp and C disagree off the knife edge at {mismatch.tolist()}"
+    assert clear.sum() >= 30 and 0 < reference[clear].mean() < 1
+    np.testing.assert_array_equal(in_warp[clear], in_jax[clear])
+
+
+def test_warp_buffers_that_overflow_raise(tower):
+    # One contact a body cannot hold a brick on a tower (4 corners on the tower): the labeller says so.
+    config = dataclasses.replace(CONFIG, mjx_impl="warp", contacts_per_free_body=1)
+    with pytest.raises(RuntimeError, match="overflowed.*contacts_per_free_body=1"):
+        label_one(Labeller(ENV, config, NOISY), KEY, tower)
+
+
+def test_warp_is_refused_where_it_cannot_run(tower):
+    config = dataclasses.replace(CONFIG, mjx_impl="warp")
+    with pytest.raises(ValueError, match="PhysicsJudge runs PhysicsConfig.mjx_impl='jax'"):
+        PhysicsJudge(ENV, config)
+    scene = physics.local_scene(tower, jnp.asarray([3, 4, 6]), jnp.asarray(BRICK_DIMS), jnp.float32(BRICK_MASS),
+                                Noise(0.0, 0.0, 0.0), ENV, config)
+    with pytest.raises(ValueError, match="simulate .* run mjx_impl='jax'"):
+        physics.simulate(scene, config)
+    with pytest.raises(ValueError, match="PhysicsConfig.contacts_per_free_body must be in 1..1024 with mjx_impl='warp'"):
+        dataclasses.replace(config, contacts_per_free_body=0)
+    assert physics.parse_physics_settings(["mjx_impl=warp"]) == {"mjx_impl": "warp"}
+    with pytest.raises(ValueError, match="PhysicsConfig.mjx_impl must be one of"):
+        physics.parse_physics_settings(["mjx_impl=cuda"])
+
+
 def test_c_on_the_labellers_own_scenes_gives_its_rollouts_verdicts(labeller, tower, tower_labels):
     # C MuJoCo on the very scenes MJX rolls out (the same free carriers, the statics fixed, the same
     # draws): the two engines alone, without what the local scene leaves out.
@@ -846,6 +888,7 @@ def test_cell_conditions_sort_every_simulated_cell_into_one_kind_and_the_topplin
         ("check_every", 0.0),
         ("rest_speed", -1.0),
         ("early_exit", 1),
+        ("mjx_impl", "cuda"),
     ],
 )
 def test_bad_physics_config_names_the_field(field, value):
