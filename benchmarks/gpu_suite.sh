@@ -48,7 +48,9 @@
 set -uo pipefail
 out=${OUT:-benchmarks/results}
 card=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '_'))" 2>/dev/null | tail -1)
-quiet() { grep -v -i -E "warp|/batch|limit reached|To disable|overflow -|cuda_timer"; }
+quiet() { grep -v -i -E "warp|/batch"; }
+# MuJoCo Warp's parts keep lines naming warp (its errors, the variant's summary): only its start-up chatter goes
+quiet_warp() { grep -v -E "^Warp |^Module |^   |/batch|cuda_timer"; }
 for part in "$@"; do
   case "$part" in
     early-exit)
@@ -111,11 +113,11 @@ for part in "$@"; do
       done ;;
     labeling-warp)  # 30 boxes on MuJoCo Warp (benchmarks/stage_warp.sh, then warp_prelude.sh), K = 1 and 8, the C pool
       timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 16384 --draws 1 8 \
-        --batches 1 --physics mjx_impl=warp --out "$out/labeling30_warp_$card.json" 2>&1 | quiet | tail -6 ;;
+        --batches 1 --physics mjx_impl=warp --out "$out/labeling30_warp_$card.json" 2>&1 | quiet_warp | tail -6 ;;
     agreement-warp)  # MuJoCo Warp's labels against C at scale (warp staged as for labeling-warp)
       timeout 560 python3 experiments/physics_agreement.py --episodes 6 --cells 10 --shortcut-cells 0 \
         --draws 16 --seed 2 --variant warp:mjx_impl=warp \
-        --out "$out/physics_agreement_warp_$card.json" 2>&1 | quiet | tail -24 ;;
+        --out "$out/physics_agreement_warp_$card.json" 2>&1 | quiet_warp | tail -24 ;;
     agreement-variants)  # the cheaper settings' agreement with C (every box free, the default physics)
       timeout 560 python3 experiments/physics_agreement.py --episodes 6 --cells 10 --shortcut-cells 0 \
         --draws 16 --seed 1 --variant dt8:timestep=0.008,check_every=0.104,rest_after=0.312 \

@@ -19,7 +19,9 @@ rm -rf "$work/tree/warp/examples" "$work/tree/warp/tests" "$work/tree/warp/bin/w
 tar -C "$work/tree" -cf - . | xz -9 -T2 > "$work/warp.tar.xz"
 rm -rf .warp1 .warp2 && mkdir -p .warp1 .warp2
 split -b 44000000 -d "$work/warp.tar.xz" "$work/part"
-[ -f "$work/part02" ] && { echo "stage_warp: more than two parts; carry them in more calls" >&2; exit 1; }
+if [ -f "$work/part02" ] || [ ! -f "$work/part01" ]; then
+  echo "stage_warp: the packed wheel is not two parts of 44 MB; change the split and the staging calls" >&2; exit 1
+fi
 mv "$work/part00" .warp1/ && mv "$work/part01" .warp2/
 for path in /.warp1/ /.warp2/; do grep -qxF "$path" .git/info/exclude || echo "$path" >> .git/info/exclude; done
 ls -la .warp1 .warp2

@@ -2,7 +2,7 @@
 # /tmp/stash (benchmarks/stage_warp.sh says how) into /tmp/site, which .whl/prelude put on PYTHONPATH.
 if [ ! -f /tmp/stash/part00 ] || [ ! -f /tmp/stash/part01 ]; then
   echo "warp_prelude: /tmp/stash lacks part00 and part01 (a fresh machine: stage them again)" >&2
-  return 3
+  return 3 2>/dev/null || exit 3
 fi
-cat /tmp/stash/part00 /tmp/stash/part01 | tar -xJ -C /tmp/site || return 3
-python3 -c "import warp; print('warp-lang', warp.__version__)" 2>&1 | tail -1
+cat /tmp/stash/part00 /tmp/stash/part01 | tar -xJ -C /tmp/site || { return 3 2>/dev/null || exit 3; }
+python3 -c "import warp; print('warp-lang', warp.__version__)" || { return 3 2>/dev/null || exit 3; }

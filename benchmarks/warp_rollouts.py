@@ -84,12 +84,14 @@ def main(argv=None) -> int:
     if not 0 <= args.fill_level < env_config.num_boxes:
         raise SystemExit(f"--fill-level must be in 0..{env_config.num_boxes - 1}, got {args.fill_level}")
     try:
-        config = dataclasses.replace(physics.PhysicsConfig(num_draws=1, early_exit=False),
-                                     **physics.parse_physics_settings(args.physics))
+        overrides = physics.parse_physics_settings(args.physics)
+        if "mjx_impl" in overrides:
+            raise ValueError("mjx_impl is set by the rows (both engines run)")
+        config = dataclasses.replace(physics.PhysicsConfig(num_draws=1, early_exit=False), **overrides)
+        engines = {"jax": config, "warp": dataclasses.replace(config, mjx_impl="warp")}
     except ValueError as error:
         raise SystemExit(f"--physics: {error}")
     num_free, num_static = config.max_free, config.max_static
-    engines = {"jax": config, "warp": dataclasses.replace(config, mjx_impl="warp")}
 
     device = jax.devices()[0]
     env = Palletization(env_config)

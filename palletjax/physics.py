@@ -99,8 +99,9 @@ class PhysicsConfig:
     num_draws: int = 1  # K noise draws per cell (1 = the paper's single draw)
     hard_threshold: float = 0.5  # hard label = probability >= this
     max_rollouts_per_call: int = 8192  # batch width: rollouts in flight at once in one MJX call
-    # MJX's `max_contact_points`: keep only the deepest `contacts_per_free_body * F` contacts of a scene
+    # MJX-JAX's `max_contact_points`: keep only the deepest `contacts_per_free_body * F` contacts of a scene
     # of F free boxes for the solver (0: keep all 4 per box pair, most of them far apart and idle).
+    # MuJoCo Warp keeps every contact: there it sizes the buffers (`mjx_impl`, below).
     # 16 gave the uncapped verdicts on every one of 672 rollouts compared (CPU) and ran 2.3x faster on
     # 30-box scenes; it drops the shallowest contacts, flush side contacts first (on 8 DBL states at 30
     # boxes, 44 % of 4-free scenes had more touching pairs than the cap allows, support contacts never).
@@ -126,8 +127,9 @@ class PhysicsConfig:
     # MJX's implementation of the labeller's rollouts (`Labeller`): "jax" (MJX-JAX, XLA-compiled) or
     # "warp" (MuJoCo Warp's CUDA kernels called from JAX; needs the `warp-lang` package, the `warp`
     # extra, and one device). On an H200, 30-box scenes of 8 free and 8 static boxes: 2,869 whole
-    # rollouts/s against MJX-JAX's 818 at a batch of 4,096, single-draw verdicts equal to C MuJoCo's on
-    # 252 of 256 (MJX-JAX's on 253; benchmarks/warp_rollouts.py). Warp's buffers hold `contacts_per_free_body * (F + S)`
+    # rollouts/s against MJX-JAX's 818 at a batch of 4,096; C MuJoCo's single-draw verdicts equal to its
+    # on 252 of 256, to MJX-JAX's on 253 (benchmarks/warp_rollouts.py's first version, with buffers of
+    # 16 x F contacts a scene). Warp's buffers hold `contacts_per_free_body * (F + S)`
     # contacts a scene (and 4 constraint rows each); a rollout that overflows them raises. The
     # environment's physics judge and `simulate` run MJX-JAX only.
     mjx_impl: str = "jax"
@@ -643,7 +645,12 @@ def scene_model(num_free: int, num_static: int, config: PhysicsConfig) -> tuple[
     # Called first under a trace (simulate inside jit), put_model would cache tracers that leak into
     # every later trace: build concrete arrays whatever the context.
     with jax.ensure_compile_time_eval():
-        return model, mjx.put_model(model, impl=config.mjx_impl)
+        mjx_model = mjx.put_model(model, impl=config.mjx_impl)
+    if config.mjx_impl == "warp":
+        # Warp's own overflow messages off (one print per scene and step where the 8 Newton iterations
+        # do not converge, as MJX-JAX runs them silently); its buffers' overflow is raised by the labeller.
+        mjx_model = mjx_model.replace(opt=mjx_model.opt.replace(_impl=mjx_model.opt._impl.replace(warn_overflow=0)))
+    return model, mjx_model
 
 
 def _require_warp() -> None:
@@ -740,18 +747,19 @@ def _settle(model: mjx.Model, qpos: jax.Array, qvel: jax.Array, warmstart: jax.A
         data = template.replace(geom_xpos=template.geom_xpos.at[statics].set(model.geom_pos[statics]),
                                 geom_xmat=template.geom_xmat.at[statics].set(xmat))
     else:
-        data = mjx.make_data(model)
+        data = mjx.make_data(model, impl=model.impl)
     data = data.replace(qpos=qpos, qvel=qvel, qacc_warmstart=warmstart)
 
     def body(carry, index):
         data, overflow = carry
         stepped = mjx.step(model, data)
-        if model.impl == mjx.Impl.WARP:  # Warp counts past its buffers and drops what does not fit
-            impl = stepped._impl
-            overflow |= (jnp.max(impl.nacon) > impl.naconmax) | (jnp.max(impl.nefc) > impl.njmax)
+        keep = True if limit is None else index < limit
+        if model.impl == mjx.Impl.WARP:  # Warp counts past its buffers and drops what does not fit:
+            impl = stepped._impl  # candidate pairs (ncollision) and contacts (nacon) of the batch, rows (nefc)
+            overflow |= keep & ((jnp.max(impl.ncollision) > impl.naconmax) | (jnp.max(impl.nacon) > impl.naconmax)
+                                | (jnp.max(impl.nefc) > impl.njmax))
         if limit is None:
             return (stepped, overflow), None
-        keep = index < limit
         return (stepped.replace(**{field: jnp.where(keep, getattr(stepped, field), getattr(data, field))
                                    for field in ("qpos", "qvel", "qacc_warmstart")}), overflow), None
 
@@ -1234,9 +1242,11 @@ class Labeller(_CellLabeller):
         available = jax.devices()
         if devices is not None and not (1 <= devices <= len(available)):
             raise ValueError(f"devices must be in 1..{len(available)} (the visible devices), got {devices}")
-        if config.mjx_impl == "warp" and (devices or len(available)) > 1:
-            raise ValueError(f"PhysicsConfig.mjx_impl='warp' labels on one device; pass devices=1 (of the "
-                             f"{len(available)} visible) or run mjx_impl='jax'")
+        if config.mjx_impl == "warp":
+            _require_warp()
+            if (devices or len(available)) > 1:
+                raise ValueError(f"PhysicsConfig.mjx_impl='warp' labels on one device; pass devices=1 (of the "
+                                 f"{len(available)} visible) or run mjx_impl='jax'")
         super().__init__(env_config, config, params)
         self.mesh = jax.sharding.Mesh(np.asarray(available[: devices or len(available)]), ("cells",))
         self._cells_sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec("cells"))
@@ -1334,8 +1344,8 @@ class Labeller(_CellLabeller):
             flags = _gather(_pack_checked(checked))  # one transfer for all three
             overflowed = ((flags & 4) > 0) & (slot >= 0)
             if np.any(overflowed):
-                raise RuntimeError(
-                    f"MuJoCo Warp's buffers overflowed in {int(overflowed.sum())} rollouts of {free_bodies} "
+                raise RuntimeError(  # the contact buffer is the batch's: one overflow flags every slot
+                    f"MuJoCo Warp's buffers overflowed in a segment of {int(overflowed.sum())} rollouts of {free_bodies} "
                     f"free boxes (contacts_per_free_body={self.config.contacts_per_free_body} sizes them): "
                     "raise it, or run mjx_impl='jax'")
             finished = ((flags & 2) > 0) & (slot >= 0)
