@@ -127,8 +127,8 @@ class PhysicsConfig:
     # MJX's implementation of the labeller's rollouts (`Labeller`): "jax" (MJX-JAX, XLA-compiled) or
     # "warp" (MuJoCo Warp's CUDA kernels called from JAX; needs the `warp-lang` package, the `warp`
     # extra, and one device). On an H200, 30-box scenes of 8 free and 8 static boxes: 2,869 whole
-    # rollouts/s against MJX-JAX's 818 at a batch of 4,096; C MuJoCo's single-draw verdicts equal to its
-    # on 252 of 256, to MJX-JAX's on 253 (benchmarks/warp_rollouts.py's first version, with buffers of
+    # rollouts/s against MJX-JAX's 818 at a batch of 4,096; its single-draw verdicts equal to C MuJoCo's
+    # on 252 of 256 (MJX-JAX's on 253; benchmarks/warp_rollouts.py's first version, with buffers of
     # 16 x F contacts a scene). Warp's buffers hold `contacts_per_free_body * (F + S)`
     # contacts a scene (and 4 constraint rows each); a rollout that overflows them raises. The
     # environment's physics judge and `simulate` run MJX-JAX only.
