@@ -113,7 +113,9 @@ for part in "$@"; do
       done ;;
     labeling-warp)  # 30 boxes on MuJoCo Warp (benchmarks/stage_warp.sh, then warp_prelude.sh), K = 1 and 8, the C pool
       timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 16384 --draws 1 8 \
-        --batches 1 --physics mjx_impl=warp --out "$out/labeling30_warp_$card.json" 2>&1 | quiet_warp | tail -6 ;;
+        --batches 1 --physics mjx_impl=warp --out "$out/labeling30_warp_$card.json" 2>&1 | quiet_warp | tail -6
+      # the compiled kernels, in parts a call brings back, for warp_prelude.sh to unpack on a later machine
+      tar -C "$HOME/.cache" -cf - warp | xz -1 -T0 | split -b 15000000 -d - "$out/warp_cache.tar.xz.part" ;;
     agreement-warp)  # MuJoCo Warp's labels against C at scale (warp staged as for labeling-warp)
       timeout 560 python3 experiments/physics_agreement.py --episodes 6 --cells 10 --shortcut-cells 0 \
         --draws 16 --seed 2 --variant warp:mjx_impl=warp \

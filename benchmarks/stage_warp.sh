@@ -6,6 +6,8 @@
 #   run carry [".warp1"]: mkdir -p /tmp/stash && cp .warp1/part00 /tmp/stash/
 #   run carry [".warp2"]: test -f /tmp/stash/part00 && cp .warp2/part01 /tmp/stash/
 #   run carry [".whl"]:   source .whl/prelude && source benchmarks/warp_prelude.sh && bash benchmarks/gpu_suite.sh labeling-warp
+# labeling-warp leaves MuJoCo Warp's compiled kernels in OUT (warp_cache.tar.xz.part*): copied into a
+# git-ignored folder here and staged to /tmp/stash by one more short call, warp_prelude.sh unpacks them.
 # Usage, from the repo root: bash benchmarks/stage_warp.sh   (about 3 minutes of xz on 2 cores)
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
