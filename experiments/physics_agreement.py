@@ -143,26 +143,22 @@ def probability_agreement(p_a: np.ndarray, p_b: np.ndarray) -> dict:
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
-    """'name:field=value,field=value' -> (name, PhysicsConfig overrides); values parsed as int, float,
-    bool, text for a text field (mjx_impl=warp), or a tuple of ints joined by '+' (free_tiers=1+2)."""
+    """'name:field=value,field=value' -> (name, PhysicsConfig overrides); each value read by its field's
+    type as `physics.parse_physics_settings` reads `--physics`, a tuple's ints joined by '+' (free_tiers=1+2)."""
     name, _, body = text.partition(":")
-    fields = {f.name: f.type for f in dataclasses.fields(physics.PhysicsConfig)}
+    fields = [f.name for f in dataclasses.fields(physics.PhysicsConfig)]
     overrides = {}
     for item in filter(None, body.split(",")):
         field, _, value = item.partition("=")
         if field not in fields:
             raise SystemExit(f"--variant {text!r}: {field!r} is not a PhysicsConfig field ({', '.join(fields)})")
+        if field == "num_draws":  # not a --physics setting; refused below with the other fixed fields
+            overrides[field] = value
+            continue
         try:
-            if value.lower() in ("true", "false"):
-                overrides[field] = value.lower() == "true"
-            elif fields[field] in ("str", str):
-                overrides[field] = value
-            elif "+" in value or fields[field] in ("tuple[int, ...]", tuple):
-                overrides[field] = tuple(int(part) for part in value.split("+") if part)
-            else:
-                overrides[field] = float(value) if any(c in value for c in ".e") else int(value)
-        except ValueError:
-            raise SystemExit(f"--variant {text!r}: cannot read {field}={value!r}") from None
+            overrides.update(physics.parse_physics_settings([f"{field}={value.replace('+', ',')}"]))
+        except ValueError as error:
+            raise SystemExit(f"--variant {text!r}: cannot read {field}={value!r} ({error})") from None
     if not name or not overrides:
         raise SystemExit(f"--variant {text!r}: expected name:field=value[,field=value]")
     # A variant re-simulates the same cells under the same draws: fields that change which cells are
