@@ -21,8 +21,8 @@
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh agreement-variants  # issue 3: those cheaper rollouts
 #       (8 ms steps; 4 solver iterations) against the C reference, 6 episodes a planner
 #   source .whl/prelude && source benchmarks/warp_prelude.sh && bash benchmarks/gpu_suite.sh labeling-warp
-#       # issue 3: the labeller on MuJoCo Warp at 30 boxes with the C pool (ROLLOUT_VARIANTS=default
-#       rollout-cost on the same warm machine for MJX-JAX on that card); agreement-warp: MuJoCo Warp against C.
+#       # issue 3: the labeller on MuJoCo Warp at 30 boxes with the C pool (labeling-jax, the same rows on
+#       MJX-JAX, on the same warm machine for the two engines on one card); agreement-warp: MuJoCo Warp against C.
 #       warp-lang is staged first by two short calls (benchmarks/stage_warp.sh says how). On a fresh
 #       machine MuJoCo Warp compiles its kernels for each scene size on the first call: over 330 s for
 #       the four on an H200 on 2026-12-22 (37 s once cached in ~/.cache/warp, 42 MB)
@@ -112,10 +112,15 @@ for part in "$@"; do
           --out "$out/rollout_cost_${name}_$card.json" 2>&1 | quiet | tail -3
       done ;;
     labeling-warp)  # 30 boxes on MuJoCo Warp (benchmarks/stage_warp.sh, then warp_prelude.sh), K = 1 and 8, the C pool
-      timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 16384 --draws 1 8 \
-        --batches 1 --physics mjx_impl=warp --out "$out/labeling30_warp_$card.json" 2>&1 | quiet_warp | tail -6
+      # 8 batches of rollouts a timed call: each scene size streams its share through its slots (one
+      # batch, as on 2026-12-22, runs each size's slots until its slowest rollout settles)
+      timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 4096 16384 \
+        --draws 1 8 --batches 8 --physics mjx_impl=warp --out "$out/labeling30_warp_$card.json" 2>&1 | quiet_warp | tail -8
       # the compiled kernels, in parts a call brings back, for warp_prelude.sh to unpack on a later machine
       tar -C "$HOME/.cache" -cf - warp | xz -1 -T0 | split -b 15000000 -d - "$out/warp_cache.tar.xz.part" ;;
+    labeling-jax)  # labeling-warp's rows on MJX-JAX, K = 1, no C pool: the two engines on one warm machine
+      timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 4096 16384 \
+        --draws 1 --batches 8 --skip-reference --out "$out/labeling30_jax_$card.json" 2>&1 | quiet | tail -6 ;;
     agreement-warp)  # MuJoCo Warp's labels against C at scale (warp staged as for labeling-warp)
       timeout 560 python3 experiments/physics_agreement.py --episodes 6 --cells 10 --shortcut-cells 0 \
         --draws 16 --seed 2 --variant warp:mjx_impl=warp \
@@ -126,6 +131,6 @@ for part in "$@"; do
         --variant it4:solver_iterations=4,line_search_iterations=4 \
         --out "$out/physics_agreement_variants_$card.json" 2>&1 | quiet | tail -24 ;;
     *)
-      echo "unknown part $part (early-exit, labeling, labeling10, labeling50, labeling-carriers-only, agreement, rollout-cost, agreement-variants, labeling-warp, agreement-warp, mask-train, mask-eval, relabel, scaling, env, mask-planes)" >&2; exit 2 ;;
+      echo "unknown part $part (early-exit, labeling, labeling10, labeling50, labeling-carriers-only, agreement, rollout-cost, agreement-variants, labeling-warp, labeling-jax, agreement-warp, mask-train, mask-eval, relabel, scaling, env, mask-planes)" >&2; exit 2 ;;
   esac
 done
