@@ -113,13 +113,14 @@ for part in "$@"; do
       done ;;
     labeling-warp)  # 30 boxes on MuJoCo Warp (benchmarks/stage_warp.sh, then warp_prelude.sh), K = 1 and 8, the C pool
       # 8 batches of rollouts a timed call: each scene size streams its share through its slots (one
-      # batch, as on 2026-12-22, runs each size's slots until its slowest rollout settles)
-      timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 4096 16384 \
+      # batch, as on 2026-12-22, pads each size's slots up to 4-fold and runs them until its slowest
+      # rollout settles)
+      timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 16384 \
         --draws 1 8 --batches 8 --physics mjx_impl=warp --out "$out/labeling30_warp_$card.json" 2>&1 | quiet_warp | tail -8
       # the compiled kernels, in parts a call brings back, for warp_prelude.sh to unpack on a later machine
       tar -C "$HOME/.cache" -cf - warp | xz -1 -T0 | split -b 15000000 -d - "$out/warp_cache.tar.xz.part" ;;
     labeling-jax)  # labeling-warp's rows on MJX-JAX, K = 1, no C pool: the two engines on one warm machine
-      timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 4096 16384 \
+      timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 16384 \
         --draws 1 --batches 8 --skip-reference --out "$out/labeling30_jax_$card.json" 2>&1 | quiet | tail -6 ;;
     agreement-warp)  # MuJoCo Warp's labels against C at scale (warp staged as for labeling-warp)
       timeout 560 python3 experiments/physics_agreement.py --episodes 6 --cells 10 --shortcut-cells 0 \
