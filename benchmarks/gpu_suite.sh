@@ -21,7 +21,7 @@
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh agreement-variants  # issue 3: those cheaper rollouts
 #       (8 ms steps; 4 solver iterations) against the C reference, 6 episodes a planner
 #   source .whl/prelude && source benchmarks/warp_prelude.sh && bash benchmarks/gpu_suite.sh labeling-warp
-#       # issue 3: the labeller on MuJoCo Warp at 30 boxes with the C pool (labeling-jax, the same rows on
+#       # issue 3: the labeller on MuJoCo Warp at 30 boxes with the C pool (labeling-jax, its K = 1 rows on
 #       MJX-JAX, on the same warm machine for the two engines on one card); agreement-warp: MuJoCo Warp against C.
 #       warp-lang is staged first by two short calls (benchmarks/stage_warp.sh says how). On a fresh
 #       machine MuJoCo Warp compiles its kernels for each scene size on the first call: over 330 s for
@@ -51,6 +51,7 @@ card=$(python3 -c "import jax; print(jax.devices()[0].device_kind.replace(' ', '
 quiet() { grep -v -i -E "warp|/batch"; }
 # MuJoCo Warp's parts keep lines naming warp (its errors, the variant's summary): only its start-up chatter goes
 quiet_warp() { grep -v -E "^Warp |^Module |^   |/batch|cuda_timer"; }
+status=0  # labeling-warp's script status (its last command is the kernel cache's packing)
 for part in "$@"; do
   case "$part" in
     early-exit)
@@ -115,11 +116,22 @@ for part in "$@"; do
       # 8 batches of rollouts a timed call: each scene size streams its share through its slots (one
       # batch, as on 2026-12-22, pads each size's slots up to 4-fold and runs them until its slowest
       # rollout settles)
-      timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 16384 \
+      # (the C pool runs first and K = 8 last, so a cold kernel compile that eats the time keeps the pool;
+      # 500 s leaves the device call's 600 room for the prelude and the kernel cache below)
+      timeout 500 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 16384 \
         --draws 1 8 --batches 8 --physics mjx_impl=warp --out "$out/labeling30_warp_$card.json" 2>&1 | quiet_warp | tail -8
-      # the compiled kernels, in parts a call brings back, for warp_prelude.sh to unpack on a later machine
-      tar -C "$HOME/.cache" -cf - warp | xz -1 -T0 | split -b 15000000 -d - "$out/warp_cache.tar.xz.part" ;;
-    labeling-jax)  # labeling-warp's rows on MJX-JAX, K = 1, no C pool: the two engines on one warm machine
+      rc=${PIPESTATUS[0]}
+      # the compiled kernels, in parts a call brings back, for warp_prelude.sh to unpack on a later
+      # machine: written apart and moved into OUT whole, so a call cut short leaves no half set
+      parts=$(mktemp -d)
+      if [ -d "$HOME/.cache/warp" ] && tar -C "$HOME/.cache" -cf - warp | xz -1 -T0 | split -b 15000000 -d - "$parts/warp_cache.tar.xz.part"; then
+        mv "$parts"/warp_cache.tar.xz.part* "$out/"
+      else
+        echo "labeling-warp: no MuJoCo Warp kernel cache in $HOME/.cache/warp to keep" >&2
+      fi
+      rm -rf "$parts"
+      [ "$rc" -eq 0 ] || { echo "labeling-warp: labeling_throughput.py exited $rc (124: cut by its timeout)" >&2; status=$rc; } ;;
+    labeling-jax)  # labeling-warp's K = 1 rows on MJX-JAX, no C pool: the two engines on one warm machine
       timeout 560 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 16384 \
         --draws 1 --batches 8 --skip-reference --out "$out/labeling30_jax_$card.json" 2>&1 | quiet | tail -6 ;;
     agreement-warp)  # MuJoCo Warp's labels against C at scale (warp staged as for labeling-warp)
@@ -135,3 +147,6 @@ for part in "$@"; do
       echo "unknown part $part (early-exit, labeling, labeling10, labeling50, labeling-carriers-only, agreement, rollout-cost, agreement-variants, labeling-warp, labeling-jax, agreement-warp, mask-train, mask-eval, relabel, scaling, env, mask-planes)" >&2; exit 2 ;;
   esac
 done
+last=$?  # the last part's pipeline (pipefail: its script's status), unless labeling-warp failed
+[ "$status" -ne 0 ] && exit "$status"
+exit "$last"

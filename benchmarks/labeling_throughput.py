@@ -12,7 +12,8 @@ feasible cells/s end to end over C's. The labeller stops each rollout once its v
 rollout its whole settle time, as the reference does, and `--compare-whole-length` times MJX that way
 too. Each timed call runs `--batches` chunks of rollouts (a stream, not one batch). Compile time is
 measured apart (first call) from run time (second call). The JSON is rewritten after every row,
-so a run cut short keeps what it measured.
+so a run cut short keeps what it measured; the C pool runs first and K > 1 last, so one cut short by
+a cold compilation (MuJoCo Warp's kernels take minutes) keeps the pool and the K = 1 rows.
 
     python benchmarks/labeling_throughput.py --out benchmarks/results/labeling.json
     # cheaper rollouts, timed (MJX and the C pool alike run the changed physics; a change of the
@@ -173,6 +174,56 @@ def main(argv=None) -> int:
               "env_config": dataclasses.asdict(env_config),
               "rows": rows, "reference": {}}
     labellers = {}
+
+    def rollout_row(level, chunk, draws, early_exit, chosen, dims, masses, total_cells, feasible_cells, distinct):
+        """Times `--batches` x `chunk` rollouts of the pairs' simulated cells; appends the row."""
+        config = dataclasses.replace(base, num_draws=draws, max_rollouts_per_call=chunk, early_exit=early_exit)
+        labeller = labellers.setdefault(config, physics.Labeller(env_config, config, params))
+        plan = labeller.plan(chosen, dims)
+        pair, x, y = np.nonzero(np.asarray(plan.simulate))
+        simulated = len(pair)
+        if simulated == 0:
+            rows.append({"fill": level, "chunk": chunk, "draws": draws, "skipped": "no cell needs simulating"})
+            return
+        # `--batches` x `chunk` rollouts per timed call (cells repeated if too few, a random sample if
+        # too many), split over the scene sizes by the cells' carriers; each size streams its share
+        # through a batch of at most `chunk` slots.
+        cells_per_call = max(1, args.batches * chunk // draws)
+        rng = np.random.default_rng((level, chunk, draws))  # early exit and whole length: the same cells
+        pick = (rng.permutation(simulated)[:cells_per_call] if simulated >= cells_per_call
+                else np.resize(np.arange(simulated), cells_per_call))
+        batch = (pair[pick], x[pick] * env_config.pallet_width + y[pick])
+        # The first call with the timed call's own key: with the early exit, which tail widths a call
+        # narrows to depends on the draws, so another key could leave one to compile inside the timed call.
+        start = time.perf_counter()
+        labeller.rollout_cells(jax.random.key(2), chosen, dims, masses, *batch)
+        first = time.perf_counter() - start
+        start = time.perf_counter()
+        stable = labeller.rollout_cells(jax.random.key(2), chosen, dims, masses, *batch)
+        seconds = time.perf_counter() - start
+        rollouts_per_s = cells_per_call * draws / seconds
+        simulated_per_s = cells_per_call / seconds
+        row = {"fill": level, "chunk": chunk, "draws": draws, "early_exit": early_exit, "pairs": args.pairs,
+               "distinct_states": distinct, "cells": total_cells, "simulated_cells": simulated,
+               # The first call compiles what no earlier row did (rows of one width share the MJX
+               # segments), so this is not comparable across rows.
+               "rollouts_timed": cells_per_call * draws, "compile_and_first_call_s": first,
+               "seconds": seconds, "rollouts_per_s": rollouts_per_s,
+               "simulated_cells_per_s": simulated_per_s,
+               # All L x W cells of the pairs take `simulated` simulated cells at this rate.
+               "cells_per_s": total_cells * simulated_per_s / max(1, simulated),
+               "feasible_cells": feasible_cells,
+               "feasible_cells_per_s": feasible_cells * simulated_per_s / max(1, simulated),
+               "simulated_fraction_of_feasible": simulated / max(1, feasible_cells),
+               "stable_fraction_simulated": float(np.mean(stable))}
+        rows.append(row)
+        if args.out:  # after every row: a run cut short by a time limit keeps what it measured
+            atomic_write_json(args.out, report)
+        print(f"fill {level:2d} batch {chunk:6d} K={draws} {'early exit' if early_exit else 'whole length'}: "
+              f"{row['cells_per_s']:10.0f} cells/s {row['feasible_cells_per_s']:9.0f} feasible/s "
+              f"{simulated_per_s:9.0f} simulated/s {rollouts_per_s:9.0f} rollouts/s "
+              f"(compile+first {first:.1f} s; {simulated} of {total_cells} cells need simulating)", flush=True)
+
     for level in args.fill_levels:
         found = pairs_for_level(env, states, fills, level, args.pairs, jax.random.fold_in(key, level))
         if found is None:
@@ -185,65 +236,26 @@ def main(argv=None) -> int:
             lambda h, d: geometry.geometric_feasible(geometry.resting_height(h, d, env_config), d, env_config)
         )(chosen.heightmap, dims))
         feasible_cells = int(feasible.sum())
-        for chunk in args.chunks:
-            # K = 1 early exit, then the same cells whole length, then the other K: a call cut short
-            # by a time limit keeps the same-card comparison.
-            runs = ([(1, True)] * (1 in args.draws) + [(1, False)] * args.compare_whole_length
-                    + [(d, True) for d in args.draws if d != 1])
-            for draws, early_exit in runs:
-                if (draws > 1 or not early_exit) and chunk != max(args.chunks):
-                    continue
-                config = dataclasses.replace(base, num_draws=draws, max_rollouts_per_call=chunk, early_exit=early_exit)
-                labeller = labellers.setdefault(config, physics.Labeller(env_config, config, params))
-                plan = labeller.plan(chosen, dims)
-                pair, x, y = np.nonzero(np.asarray(plan.simulate))
-                simulated = len(pair)
-                if simulated == 0:
-                    rows.append({"fill": level, "chunk": chunk, "draws": draws, "skipped": "no cell needs simulating"})
-                    continue
-                # `--batches` x `chunk` rollouts per timed call (cells repeated if too few, a random
-                # sample if too many), split over the scene sizes by the cells' carriers; each size
-                # streams its share through a batch of at most `chunk` slots.
-                cells_per_call = max(1, args.batches * chunk // draws)
-                rng = np.random.default_rng((level, chunk, draws))  # early exit and whole length: the same cells
-                pick = (rng.permutation(simulated)[:cells_per_call] if simulated >= cells_per_call
-                        else np.resize(np.arange(simulated), cells_per_call))
-                batch = (pair[pick], x[pick] * env_config.pallet_width + y[pick])
-                # The first call with the timed call's own key: with the early exit, which tail widths
-                # a call narrows to depends on the draws, so another key could leave one to compile
-                # inside the timed call.
-                start = time.perf_counter()
-                labeller.rollout_cells(jax.random.key(2), chosen, dims, masses, *batch)
-                first = time.perf_counter() - start
-                start = time.perf_counter()
-                stable = labeller.rollout_cells(jax.random.key(2), chosen, dims, masses, *batch)
-                seconds = time.perf_counter() - start
-                rollouts_per_s = cells_per_call * draws / seconds
-                simulated_per_s = cells_per_call / seconds
-                row = {"fill": level, "chunk": chunk, "draws": draws, "early_exit": early_exit, "pairs": args.pairs,
-                       "distinct_states": distinct, "cells": total_cells, "simulated_cells": simulated,
-                       # The first call compiles what no earlier row did (rows of one width share the
-                       # MJX segments), so this is not comparable across rows.
-                       "rollouts_timed": cells_per_call * draws, "compile_and_first_call_s": first,
-                       "seconds": seconds, "rollouts_per_s": rollouts_per_s,
-                       "simulated_cells_per_s": simulated_per_s,
-                       # All L x W cells of the pairs take `simulated` simulated cells at this rate.
-                       "cells_per_s": total_cells * simulated_per_s / max(1, simulated),
-                       "feasible_cells": feasible_cells,
-                       "feasible_cells_per_s": feasible_cells * simulated_per_s / max(1, simulated),
-                       "simulated_fraction_of_feasible": simulated / max(1, feasible_cells),
-                       "stable_fraction_simulated": float(np.mean(stable))}
-                rows.append(row)
-                if args.out:  # after every row: a run cut short by a time limit keeps what it measured
-                    atomic_write_json(args.out, report)
-                print(f"fill {level:2d} batch {chunk:6d} K={draws} {'early exit' if early_exit else 'whole length'}: "
-                      f"{row['cells_per_s']:10.0f} cells/s {row['feasible_cells_per_s']:9.0f} feasible/s "
-                      f"{simulated_per_s:9.0f} simulated/s {rollouts_per_s:9.0f} rollouts/s "
-                      f"(compile+first {first:.1f} s; {simulated} of {total_cells} cells need simulating)",
-                      flush=True)
-        # End to end at the largest batch, K = 1: plan, compaction, rollouts, scatter.
+        # The order keeps what a run cut short by a time limit (a cold compile) has measured: the C
+        # pool first (it needs only the plan), then K = 1 early exit at each chunk, the same cells
+        # whole length, `label()` end to end, and K > 1 last; the JSON after each.
         config = dataclasses.replace(base, num_draws=1, max_rollouts_per_call=max(args.chunks), early_exit=True)
         labeller = labellers.setdefault(config, physics.Labeller(env_config, config, params))
+        ref = None
+        if not args.skip_reference:
+            ref = reference_rate(chosen, dims, masses, labeller.plan(chosen, dims), env_config, base, params,
+                                 args.workers, args.reference_cells, jax.random.key(3))
+            report["reference"][str(level)] = ref
+            if args.out:
+                atomic_write_json(args.out, report)
+            print(f"fill {level:2d} C MuJoCo pool ({args.workers} processes, all boxes free): "
+                  f"{ref['cells_per_s']:.0f} cells/s", flush=True)
+        k1 = [(chunk, 1, True) for chunk in args.chunks] * (1 in args.draws)
+        k1 += [(max(args.chunks), 1, False)] * args.compare_whole_length
+        later = [(max(args.chunks), draws, True) for draws in args.draws if draws != 1]
+        for chunk, draws, early_exit in k1:
+            rollout_row(level, chunk, draws, early_exit, chosen, dims, masses, total_cells, feasible_cells, distinct)
+        # End to end at the largest batch, K = 1: plan, compaction, rollouts, scatter.
         labeller.label(jax.random.key(4), chosen, dims, masses)  # the timed call's key: all compiled
         start = time.perf_counter()
         labels = labeller.label(jax.random.key(4), chosen, dims, masses)
@@ -261,11 +273,7 @@ def main(argv=None) -> int:
         if whole and exit_rows:
             report.setdefault("early_exit_speedup", {})[str(level)] = (
                 exit_rows[0]["rollouts_per_s"] / whole[0]["rollouts_per_s"])
-        if not args.skip_reference:
-            plan = labellers[next(iter(labellers))].plan(chosen, dims)
-            ref = reference_rate(chosen, dims, masses, plan, env_config, base, params, args.workers,
-                                 args.reference_cells, jax.random.key(3))
-            report["reference"][str(level)] = ref
+        if ref is not None:
             best = max((r["simulated_cells_per_s"] for r in rows if r.get("fill") == level and r.get("draws") == 1
                         and r.get("early_exit") and "simulated_cells_per_s" in r), default=float("nan"))
             ref["mjx_best_simulated_cells_per_s"] = best
@@ -276,9 +284,12 @@ def main(argv=None) -> int:
             ref["speedup_whole_length"] = whole_best / ref["cells_per_s"]
             # The pool labels every feasible cell by simulating it (no shortcuts): end to end against that.
             ref["end_to_end_feasible_speedup"] = end_to_end["feasible_cells_per_s"] / ref["cells_per_s"]
-            print(f"fill {level:2d} C MuJoCo pool ({args.workers} processes, all boxes free): "
-                  f"{ref['cells_per_s']:.0f} cells/s; MJX simulated cells / C = {ref['speedup']:.1f}x; "
+            print(f"fill {level:2d} MJX simulated cells / C = {ref['speedup']:.1f}x; "
                   f"label() feasible cells / C = {ref['end_to_end_feasible_speedup']:.1f}x", flush=True)
+        if args.out:
+            atomic_write_json(args.out, report)
+        for chunk, draws, early_exit in later:
+            rollout_row(level, chunk, draws, early_exit, chosen, dims, masses, total_cells, feasible_cells, distinct)
         _memory(device, report)
         if args.out:
             atomic_write_json(args.out, report)
