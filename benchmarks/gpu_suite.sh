@@ -115,11 +115,12 @@ for part in "$@"; do
     labeling-warp)  # 30 boxes on MuJoCo Warp (benchmarks/stage_warp.sh, then warp_prelude.sh), K = 1 and 8, the C pool
       # 8 batches of rollouts a timed call: each scene size streams its share through its slots (one
       # batch, as on 2026-12-22, pads each size's slots up to 4-fold and runs them until its slowest
-      # rollout settles)
+      # rollout settles); label() end to end with idle slots parked (the default) and simulated on
       # (the C pool runs first and K = 8 last, so a cold kernel compile that eats the time keeps the pool;
       # 500 s leaves the device call's 600 room for the prelude and the kernel cache below)
       timeout 500 python3 benchmarks/labeling_throughput.py --fill-levels 30 --pairs 64 --chunks 16384 \
-        --draws 1 8 --batches 8 --physics mjx_impl=warp --out "$out/labeling30_warp_$card.json" 2>&1 | quiet_warp | tail -8
+        --draws 1 8 --batches 8 --physics mjx_impl=warp --compare-unparked --out "$out/labeling30_warp_$card.json" \
+        2>&1 | quiet_warp | tail -9
       rc=${PIPESTATUS[0]}
       # the compiled kernels, in parts a call brings back, for warp_prelude.sh to unpack on a later
       # machine: written apart and moved into OUT whole, so a call cut short leaves no half set

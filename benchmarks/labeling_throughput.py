@@ -123,6 +123,9 @@ def main(argv=None) -> int:
     parser.add_argument("--compare-whole-length", action="store_true",
                         help="also time K = 1 at the largest chunk with early_exit off (every rollout its whole settle time)")
     parser.add_argument("--skip-reference", action="store_true", help="no C MuJoCo pool")
+    parser.add_argument("--compare-unparked", action="store_true",
+                        help="MuJoCo Warp: also time label() end to end with Labeller.park_idle_slots off "
+                             "(idle slots simulated on, as before 2026-12-22)")
     parser.add_argument("--physics", nargs="+", default=[], metavar="FIELD=VALUE",
                         help="other PhysicsConfig fields for every row (not those the flags above or the rows "
                              "set: num_draws, max_rollouts_per_call, early_exit, max_free, max_static, "
@@ -142,6 +145,8 @@ def main(argv=None) -> int:
         overrides = physics.parse_physics_settings(args.physics)
     except ValueError as error:
         raise SystemExit(f"--physics: {error}")
+    if args.compare_unparked and overrides.get("mjx_impl") != "warp":
+        raise SystemExit("--compare-unparked needs --physics mjx_impl=warp (only MuJoCo Warp parks idle slots)")
     own_flags = {"max_rollouts_per_call": "--chunks", "early_exit": "the rows (--compare-whole-length)",
                  "max_free": "--max-free", "max_static": "--max-static", "settle_time": "--settle-time",
                  "contacts_per_free_body": "--contacts-per-free-body", "free_neighbours": "--carriers-only"}
@@ -267,6 +272,20 @@ def main(argv=None) -> int:
         rows.append(end_to_end)
         print(f"fill {level:2d} end to end label(): {end_to_end['cells_per_s']:10.0f} cells/s "
               f"{end_to_end['feasible_cells_per_s']:9.0f} feasible/s", flush=True)
+        if args.compare_unparked:  # the same call with idle slots simulated on (warm: the same programs)
+            labeller.park_idle_slots = False
+            start = time.perf_counter()
+            unparked = labeller.label(jax.random.key(4), chosen, dims, masses)
+            jax.block_until_ready(unparked.probability)
+            seconds = time.perf_counter() - start
+            labeller.park_idle_slots = True
+            same = bool(np.array_equal(np.asarray(unparked.probability), np.asarray(labels.probability)))
+            rows.append({**end_to_end, "parked": False, "seconds": seconds, "cells_per_s": total_cells / seconds,
+                         "feasible_cells_per_s": feasible_cells / seconds, "same_labels_as_parked": same})
+            end_to_end["parked"] = True
+            end_to_end["speedup_over_unparked"] = seconds / end_to_end["seconds"]
+            print(f"fill {level:2d} end to end, idle slots simulated on: {total_cells / seconds:10.0f} cells/s "
+                  f"(parked {end_to_end['speedup_over_unparked']:.2f}x; the same labels: {same})", flush=True)
         whole = [r for r in rows if r.get("fill") == level and r.get("early_exit") is False]
         exit_rows = [r for r in rows if r.get("fill") == level and r.get("early_exit") and r.get("draws") == 1
                      and r.get("chunk") == max(args.chunks)]

@@ -1134,6 +1134,36 @@ def _merge(flight: Flight, fresh: Flight, refill: jax.Array) -> Flight:
     return jax.tree.map(lambda old, new: jnp.where(refill.reshape((-1,) + (1,) * (old.ndim - 1)), new, old), flight, fresh)
 
 
+def _parked(flight: Flight) -> Flight:
+    """A flight of the same shapes (B, ...) whose slots hold nothing that can touch: every free slot
+    unused and 1,000 in up in the air, 40 in apart far from the pallet (from rest it falls about 2 in
+    in a 0.1 s segment), every static slot unused far below the floor (as `local_scene` parks them). MuJoCo
+    Warp finds no contact there and its solver no constraint row, so an idle slot costs a fraction of
+    a rollout; its verdict is never read."""
+    batch, num_free = flight.scene.free_index.shape
+    num_static = flight.scene.static_active.shape[1]
+    far = 1000.0 + 40.0 * jnp.arange(num_free, dtype=jnp.float32)
+    static_far = jnp.stack(
+        [-1000.0 - 40.0 * jnp.arange(num_static, dtype=jnp.float32),
+         jnp.zeros((num_static,)), jnp.full((num_static,), -1000.0)], axis=-1
+    )  # fmt: skip
+    identity = jnp.array(IDENTITY_QUATERNION, jnp.float32)
+    scene = Scene(
+        free_half_size=jnp.ones((num_free, 3)),
+        free_position=jnp.stack([far, jnp.zeros_like(far), jnp.full_like(far, 1000.0)], axis=-1),
+        free_quaternion=jnp.tile(identity, (num_free, 1)),
+        free_mass=jnp.ones((num_free,)),
+        free_index=jnp.full((num_free,), -2, jnp.int32),
+        static_half_size=jnp.ones((num_static, 3)),
+        static_position=static_far,
+        static_quaternion=jnp.tile(identity, (num_static, 1)),
+        static_active=jnp.zeros((num_static,), bool),
+    )
+    zeros = jnp.zeros((6 * num_free,))
+    one = Flight(scene, _initial_qpos(scene), zeros, zeros, jnp.int32(0))
+    return jax.tree.map(lambda leaf, like: jnp.broadcast_to(leaf, like.shape).astype(like.dtype), one, flight)
+
+
 def _free_needed(state: EnvState, dims: jax.Array, cell: jax.Array, env_config: EnvConfig, config: PhysicsConfig):
     """() int32: free bodies the scene of a flat cell needs (the new box, its movable carriers and, with
     `free_neighbours`, the boxes freed after them)."""
@@ -1231,6 +1261,10 @@ class Labeller(_CellLabeller):
     """
 
     min_narrow_width = 256  # slots: the tail of a stream narrows no further (see `_rollout_chunks`)
+    # MuJoCo Warp: slots with no rollout (a first batch's padding, rollouts finished with none waiting)
+    # are parked (`_parked`) before each segment, so the batch spends little on them; their
+    # verdicts are never read, so the labels are the same either way (False: they go on simulating).
+    park_idle_slots = True
 
     def __init__(
         self,
@@ -1270,6 +1304,8 @@ class Labeller(_CellLabeller):
         self._advance = {size: _compiled_advance(sized[size], cells) for size in sized}
         self._merge = jax.jit(_merge, out_shardings=cells, donate_argnums=0)
         self._take = jax.jit(lambda flight, index: jax.tree.map(lambda leaf: leaf[index], flight), out_shardings=cells)
+        self._park = jax.jit(lambda flight, idle: _merge(flight, _parked(flight), idle), out_shardings=cells,
+                             donate_argnums=0)
 
     def rollout_cells(
         self, key: jax.Array, states: EnvState, dims: jax.Array, masses: jax.Array, pair: np.ndarray, cell: np.ndarray
@@ -1340,6 +1376,9 @@ class Labeller(_CellLabeller):
                 flight = self._take(flight, self._put(index.astype(np.int32), self._cells_sharding))
                 slot = np.where(np.arange(narrower) < len(busy), slot[index], -1)
                 width = narrower
+            idle = slot < 0
+            if self.config.mjx_impl == "warp" and self.park_idle_slots and np.any(idle):
+                flight = self._park(flight, self._put(idle, self._cells_sharding))  # each segment: from rest
             flight, checked = self._advance[free_bodies](flight)
             flags = _gather(_pack_checked(checked))  # one transfer for all three
             overflowed = ((flags & 4) > 0) & (slot >= 0)

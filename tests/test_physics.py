@@ -512,6 +512,24 @@ def test_warp_labels_match_the_c_reference_under_the_same_draws(warp_labeller, t
     np.testing.assert_array_equal(in_warp[clear], in_jax[clear])
 
 
+def test_warp_parks_idle_slots_without_changing_a_verdict(warp_labeller, tower, tower_labels, monkeypatch):
+    # 24 cells x K = 2 in a batch of 64 slots: 16 padding slots from the start, and finished rollouts
+    # with none waiting after. Parked (the default) or simulated on, the verdicts are the same.
+    cells = np.argwhere(np.asarray(tower_labels.simulated[0]))[:24]
+    assert len(cells) == 24
+    args = (KEY, stack([tower]), jnp.asarray([BRICK_DIMS]), jnp.asarray([BRICK_MASS], jnp.float32),
+            np.zeros(len(cells), np.int32), (cells[:, 0] * ENV.pallet_width + cells[:, 1]).astype(np.int32))
+    idle_counts, park = [], warp_labeller._park
+    monkeypatch.setattr(warp_labeller, "_park", lambda flight, idle: idle_counts.append(int(np.sum(idle))) or park(flight, idle))
+    parked = warp_labeller.rollout_cells(*args)
+    assert idle_counts and idle_counts[0] == 64 - 48 and max(idle_counts) > 16  # padding, then finished slots
+    monkeypatch.setattr(warp_labeller, "park_idle_slots", False)
+    idle_counts.clear()
+    np.testing.assert_array_equal(warp_labeller.rollout_cells(*args), parked)
+    assert not idle_counts
+    assert 0 < parked.mean() < 1
+
+
 def test_warp_buffers_that_overflow_raise(tower):
     # One contact a body cannot hold a brick on a tower (4 corners on the tower): the labeller says so.
     config = dataclasses.replace(CONFIG, mjx_impl="warp", contacts_per_free_body=1)
@@ -1210,6 +1228,7 @@ def test_agreement_refuses_bad_flags_before_any_rollout(argv, message, tmp_path)
     (["--physics", "free_neighbours=true", "max_free=2"],  # a flag's field: one way to set it
      r"--physics \['free_neighbours', 'max_free'\]: set by --carriers-only, --max-free"),
     (["--physics", "solver_iterations=0"], "--physics: .*solver_iterations"),
+    (["--compare-unparked"], "--compare-unparked needs --physics mjx_impl=warp"),  # MJX-JAX parks nothing
 ])
 def test_labeling_benchmark_refuses_bad_flags_before_any_rollout(argv, message, tmp_path):
     script = load_experiment("labeling_throughput", folder="benchmarks")
