@@ -274,11 +274,13 @@ def main(argv=None) -> int:
               f"{end_to_end['feasible_cells_per_s']:9.0f} feasible/s", flush=True)
         if args.compare_unparked:  # the same call with idle slots simulated on (warm: the same programs)
             labeller.park_idle_slots = False
-            start = time.perf_counter()
-            unparked = labeller.label(jax.random.key(4), chosen, dims, masses)
-            jax.block_until_ready(unparked.probability)
-            seconds = time.perf_counter() - start
-            labeller.park_idle_slots = True
+            try:
+                start = time.perf_counter()
+                unparked = labeller.label(jax.random.key(4), chosen, dims, masses)
+                jax.block_until_ready(unparked.probability)
+                seconds = time.perf_counter() - start
+            finally:
+                labeller.park_idle_slots = True
             same = bool(np.array_equal(np.asarray(unparked.probability), np.asarray(labels.probability)))
             rows.append({**end_to_end, "parked": False, "seconds": seconds, "cells_per_s": total_cells / seconds,
                          "feasible_cells_per_s": feasible_cells / seconds, "same_labels_as_parked": same})

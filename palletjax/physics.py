@@ -1134,13 +1134,18 @@ def _merge(flight: Flight, fresh: Flight, refill: jax.Array) -> Flight:
     return jax.tree.map(lambda old, new: jnp.where(refill.reshape((-1,) + (1,) * (old.ndim - 1)), new, old), flight, fresh)
 
 
+# in: a parked box's height. The longest segment PhysicsConfig allows (check_every or settle_time, 5 s)
+# drops a box from rest 4,828 in; from 6,000 in it is still 1,000 in over the floor at its end.
+PARKED_HEIGHT = 6000.0
+
+
 def _parked(flight: Flight) -> Flight:
     """A flight of the same shapes (B, ...) whose slots hold nothing that can touch: every free slot
-    unused and 1,000 in up in the air, 40 in apart far from the pallet (from rest it falls about 2 in
-    in a 0.1 s segment), every static slot unused far below the floor (as `local_scene` parks them). MuJoCo
-    Warp finds no contact there and its solver no constraint row, so an idle slot costs a fraction of
-    a rollout; its verdict is never read."""
-    batch, num_free = flight.scene.free_index.shape
+    unused and `PARKED_HEIGHT` up in the air, 40 in apart far from the pallet (re-parked from rest
+    before each segment, it falls about 2 in in the default 0.1 s one), every static slot unused far
+    below the floor (as `local_scene` parks them). MuJoCo Warp finds no contact there and its solver
+    no constraint row, so an idle slot costs a fraction of a rollout; its verdict is never read."""
+    _, num_free = flight.scene.free_index.shape
     num_static = flight.scene.static_active.shape[1]
     far = 1000.0 + 40.0 * jnp.arange(num_free, dtype=jnp.float32)
     static_far = jnp.stack(
@@ -1150,7 +1155,7 @@ def _parked(flight: Flight) -> Flight:
     identity = jnp.array(IDENTITY_QUATERNION, jnp.float32)
     scene = Scene(
         free_half_size=jnp.ones((num_free, 3)),
-        free_position=jnp.stack([far, jnp.zeros_like(far), jnp.full_like(far, 1000.0)], axis=-1),
+        free_position=jnp.stack([far, jnp.zeros_like(far), jnp.full_like(far, PARKED_HEIGHT)], axis=-1),
         free_quaternion=jnp.tile(identity, (num_free, 1)),
         free_mass=jnp.ones((num_free,)),
         free_index=jnp.full((num_free,), -2, jnp.int32),

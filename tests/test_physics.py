@@ -530,6 +530,28 @@ def test_warp_parks_idle_slots_without_changing_a_verdict(warp_labeller, tower, 
     assert 0 < parked.mean() < 1
 
 
+def test_warp_parked_slots_fall_free_through_the_longest_segment(tower):
+    # A parked slot touches nothing however long the segment PhysicsConfig allows (5 s): its boxes fall
+    # freely from rest, far over the floor at the end, and the segment overflows no buffer.
+    config = dataclasses.replace(CONFIG, mjx_impl="warp", settle_time=5.0, check_every=5.0, early_exit=False,
+                                 max_free=2, max_static=2, free_tiers=())
+    scene = physics.local_scene(tower, jnp.asarray([3, 4, 6]), jnp.asarray(BRICK_DIMS), jnp.float32(BRICK_MASS),
+                                Noise(0.0, 0.0, 0.0), ENV, config)
+    zeros = jnp.zeros((2, 6 * config.max_free))
+    flight = physics.Flight(stack([scene, scene]), jnp.stack([physics._initial_qpos(scene)] * 2), zeros, zeros,
+                            jnp.zeros(2, jnp.int32))
+    parked = physics._parked(flight)
+    flight, checked = jax.jit(functools.partial(physics._advance, config=config))(parked)
+    seconds = config.segment_steps * config.timestep
+    assert seconds == pytest.approx(5.0)
+    qpos, qvel = np.asarray(flight.qpos).reshape(2, -1, 7), np.asarray(flight.qvel).reshape(2, -1, 6)
+    start = np.asarray(parked.qpos).reshape(2, -1, 7)
+    np.testing.assert_allclose(qpos[..., :2], start[..., :2], atol=1e-6)  # no push sideways: no contact
+    np.testing.assert_allclose(qvel[..., 2], -9.81 * seconds, rtol=1e-3)  # free fall, never caught
+    np.testing.assert_allclose(qvel[..., [0, 1, 3, 4, 5]], 0.0, atol=1e-6)
+    assert np.all(qpos[..., 2] / physics.INCH > 500) and not np.asarray(checked.overflow).any()
+
+
 def test_warp_buffers_that_overflow_raise(tower):
     # One contact a body cannot hold a brick on a tower (4 corners on the tower): the labeller says so.
     config = dataclasses.replace(CONFIG, mjx_impl="warp", contacts_per_free_body=1)
