@@ -21,11 +21,12 @@
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh agreement-variants  # issue 3: those cheaper rollouts
 #       (8 ms steps; 4 solver iterations) against the C reference, 6 episodes a planner
 #   source .whl/prelude && source benchmarks/warp_prelude.sh && bash benchmarks/gpu_suite.sh labeling-warp
+#   source .whl/prelude && bash benchmarks/gpu_suite.sh labeling-jax   # the next call, on the same warm machine
 #       # issue 3: the labeller on MuJoCo Warp at 30 boxes with the C pool (labeling-jax, its K = 1 rows on
 #       MJX-JAX, on the same warm machine for the two engines on one card); agreement-warp: MuJoCo Warp against C.
 #       warp-lang is staged first by two short calls (benchmarks/stage_warp.sh says how). On a fresh
-#       machine MuJoCo Warp compiles its kernels for each scene size on the first call: over 330 s for
-#       the four on an H200 on 2026-12-22 (37 s once cached in ~/.cache/warp, 42 MB)
+#       machine MuJoCo Warp compiles its kernels for each scene size on the first call: on an H200 on
+#       2026-12-22 a first attempt finished no row in 330 s (37 s once cached in ~/.cache/warp, 42 MB)
 #   source .whl/prelude && bash benchmarks/gpu_suite.sh mask-train    # issue 4: the mask's training data, ~9 min
 #       rounds of 25 states per policy until 400 s have passed, into OUT/mask_train.tar (a shard per
 #       round and policy: more files than a device call brings back)
@@ -125,10 +126,12 @@ for part in "$@"; do
       # the compiled kernels, in parts a call brings back, for warp_prelude.sh to unpack on a later
       # machine: written apart and moved into OUT whole, so a call cut short leaves no half set
       parts=$(mktemp -d)
-      if [ -d "$HOME/.cache/warp" ] && tar -C "$HOME/.cache" -cf - warp | xz -1 -T0 | split -b 15000000 -d - "$parts/warp_cache.tar.xz.part"; then
+      if [ ! -d "$HOME/.cache/warp" ]; then
+        echo "labeling-warp: no MuJoCo Warp kernel cache in $HOME/.cache/warp to keep" >&2
+      elif tar -C "$HOME/.cache" -cf - warp | xz -1 -T0 | split -b 15000000 -d - "$parts/warp_cache.tar.xz.part"; then
         mv "$parts"/warp_cache.tar.xz.part* "$out/"
       else
-        echo "labeling-warp: no MuJoCo Warp kernel cache in $HOME/.cache/warp to keep" >&2
+        echo "labeling-warp: packing the kernel cache failed; none kept" >&2
       fi
       rm -rf "$parts"
       [ "$rc" -eq 0 ] || { echo "labeling-warp: labeling_throughput.py exited $rc (124: cut by its timeout)" >&2; status=$rc; } ;;

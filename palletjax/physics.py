@@ -1135,7 +1135,7 @@ def _merge(flight: Flight, fresh: Flight, refill: jax.Array) -> Flight:
 
 
 # in: a parked box's height. The longest segment PhysicsConfig allows (check_every or settle_time, 5 s)
-# drops a box from rest 4,828 in; from 6,000 in it is still 1,000 in over the floor at its end.
+# drops a box from rest 4,828 in; from 6,000 in it is still over 1,000 in above the floor at its end.
 PARKED_HEIGHT = 6000.0
 
 
