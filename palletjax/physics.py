@@ -546,6 +546,18 @@ def scene_boxes(state: EnvState, corner: jax.Array, dims: jax.Array, env_config:
     return SceneBoxes(free_used, free_pick, static_active, static_pick, static_candidate, gap_new)
 
 
+def _unused_slot_positions(num_free: int, num_static: int, free_height: float) -> tuple[jax.Array, jax.Array]:
+    """Centres (in) for unused slots, far from the pallet and from each other: (F, 3) free boxes of half
+    size 1 in, 40 in apart at `free_height` (1 in: on the floor), and (S, 3) static ones far below the floor."""
+    far = 1000.0 + 40.0 * jnp.arange(num_free, dtype=jnp.float32)
+    free = jnp.stack([far, jnp.zeros_like(far), jnp.full_like(far, free_height)], axis=-1)
+    static = jnp.stack(
+        [-1000.0 - 40.0 * jnp.arange(num_static, dtype=jnp.float32),
+         jnp.zeros((num_static,)), jnp.full((num_static,), -1000.0)], axis=-1
+    )  # fmt: skip
+    return free, static
+
+
 def local_scene(
     state: EnvState,
     corner: jax.Array,
@@ -575,20 +587,15 @@ def local_scene(
     free_quaternion = jnp.concatenate([yaw_quaternion(noise.yaw)[None], state.placed_quaternion[free_pick]])
     free_mass = jnp.concatenate([jnp.reshape(mass, (1,)), state.placed_masses[free_pick]])
     free_index = jnp.concatenate([jnp.array([-1], jnp.int32), jnp.where(free_used, free_pick, -2)])
-    # Unused free slots: small boxes resting on the floor far from the pallet, one per metre.
-    far = 1000.0 + 40.0 * jnp.arange(num_free, dtype=jnp.float32)
-    unused_position = jnp.stack([far, jnp.zeros_like(far), jnp.full_like(far, 1.0)], axis=-1)
+    # Unused free slots: small boxes resting on the floor far from the pallet; unused static slots far
+    # below the floor (static geoms never touch the floor or each other).
+    unused_position, static_far = _unused_slot_positions(num_free, num_static, 1.0)
     active = free_index > -2
     free_half = jnp.where(active[:, None], free_half, 1.0)
     free_position = jnp.where(active[:, None], free_position, unused_position)
     free_quaternion = jnp.where(active[:, None], free_quaternion, jnp.array(IDENTITY_QUATERNION))
     free_mass = jnp.where(active, free_mass, 1.0)
 
-    # Unused static slots: far below the floor (static geoms never touch the floor or each other).
-    static_far = jnp.stack(
-        [-1000.0 - 40.0 * jnp.arange(num_static, dtype=jnp.float32),
-         jnp.zeros((num_static,)), jnp.full((num_static,), -1000.0)], axis=-1
-    )  # fmt: skip
     static_half = jnp.where(static_active[:, None], half[static_pick], 1.0)
     static_position = jnp.where(static_active[:, None], state.placed_position[static_pick], static_far)
     static_quaternion = jnp.where(
@@ -1147,15 +1154,11 @@ def _parked(flight: Flight) -> Flight:
     no constraint row, so an idle slot costs a fraction of a rollout; its verdict is never read."""
     _, num_free = flight.scene.free_index.shape
     num_static = flight.scene.static_active.shape[1]
-    far = 1000.0 + 40.0 * jnp.arange(num_free, dtype=jnp.float32)
-    static_far = jnp.stack(
-        [-1000.0 - 40.0 * jnp.arange(num_static, dtype=jnp.float32),
-         jnp.zeros((num_static,)), jnp.full((num_static,), -1000.0)], axis=-1
-    )  # fmt: skip
+    free_far, static_far = _unused_slot_positions(num_free, num_static, PARKED_HEIGHT)
     identity = jnp.array(IDENTITY_QUATERNION, jnp.float32)
     scene = Scene(
         free_half_size=jnp.ones((num_free, 3)),
-        free_position=jnp.stack([far, jnp.zeros_like(far), jnp.full_like(far, PARKED_HEIGHT)], axis=-1),
+        free_position=free_far,
         free_quaternion=jnp.tile(identity, (num_free, 1)),
         free_mass=jnp.ones((num_free,)),
         free_index=jnp.full((num_free,), -2, jnp.int32),
